@@ -1,0 +1,44 @@
+# kipode: two commands do all the set-up.
+#   make lab   - create .venv, install everything, start JupyterLab on notebooks/
+#   make test  - the same set-up, then lint, unit tests, notebooks (nbval) and the browser test
+#
+# Extra JupyterLab flags:  make lab LAB_ARGS="--no-browser --port 8899"
+# Extra pytest flags:      make test PYTEST_ARGS="-x -k so3"
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.kipode-installed
+# The CPU build of PyTorch. Installed first, and only when the venv has no torch yet,
+# so a torch you installed yourself (e.g. a CUDA build) is kept.
+TORCH_SPEC ?= torch==2.13.0
+LAB_ARGS ?=
+PYTEST_ARGS ?=
+# JupyterLab refuses to run as root without --allow-root (CI and these machines run as root).
+ROOT_FLAG := $(shell [ "$$(id -u)" = 0 ] && echo --allow-root)
+
+.PHONY: lab test venv browser clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --progress-bar off "$(TORCH_SPEC)"
+	$(PY) -m pip install --progress-bar off -r requirements.txt
+	$(PY) -m pip install --progress-bar off --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+
+# Debian's chromium for the browser test (tests/test_browser.py); Playwright drives it.
+browser:
+	@bash .ci/ensure-chromium
+
+lab: $(STAMP)
+	$(VENV)/bin/jupyter lab --notebook-dir=notebooks $(ROOT_FLAG) $(LAB_ARGS)
+
+test: $(STAMP) browser
+	$(PY) -m ruff check kipode tests benchmarks
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+clean:
+	rm -rf $(VENV) build .pytest_cache
