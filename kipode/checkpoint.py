@@ -1,0 +1,261 @@
+"""Checkpoints of the keypoint network: a state_dict of tensors plus JSON metadata, safe to load.
+
+A checkpoint is one file written by ``torch.save`` holding only plain containers, strings,
+numbers and tensors, so it is read back with ``torch.load(weights_only=True)``: no pickled code
+is ever executed. Its top level is a dict:
+
+* ``"format"``: the string ``"kipode-checkpoint"``; ``"format_version"``: int, 1;
+* ``"meta"``: a JSON string with ``objects`` (``[{"name", "obj_id"}]``, in head-block order),
+  ``keypoints`` (``{obj_id: [[x, y, z], ...]}``, metres, object frame), ``n_keypoints``,
+  ``crop_size``, ``width``, ``sigma``, ``kipode_version``, ``dtype``, and what training adds
+  (``step``, ``epoch``, ``history``, ``args``, ...);
+* ``"state_dict"``: the model's tensors (float32, or float16 when saved with ``half=True``;
+  loaded back as float32);
+* ``"training"`` (optional): the optimizer, scheduler, scaler and RNG states ``--resume`` needs.
+
+Writes are atomic: the file goes to a temporary name in the same folder and is moved over the
+old one with ``os.replace``, so an interrupted save leaves the previous checkpoint intact.
+Reading checks everything and raises :class:`CheckpointError` (a ``ValueError``) naming the file
+for a truncated or corrupted file, a file that is not a kipode checkpoint, or one whose tensors do
+not fit the architecture its metadata describes.
+
+The shipped default model lives at ``data/models/default.pt`` in the repository (found next to
+the ``kipode`` package, i.e. ``Path(kipode.__file__).parents[1] / "data/models/default.pt"``); the
+environment variable ``KIPODE_DEFAULT_MODEL`` points elsewhere. ``load_model()`` without a path
+loads it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from kipode.model import KeypointUNet
+
+__all__ = [
+    "CheckpointError",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "default_model_path",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_model",
+    "model_metadata",
+    "keypoints_from_meta",
+]
+
+FORMAT = "kipode-checkpoint"
+FORMAT_VERSION = 1
+DEFAULT_MODEL_NAME = "default.pt"
+_REQUIRED_META = ("objects", "keypoints", "n_keypoints", "crop_size", "width")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is unreadable, corrupted, truncated, or does not match what it claims."""
+
+
+def default_model_path() -> Path:
+    """Where the shipped default model lives: ``$KIPODE_DEFAULT_MODEL`` or ``<repo>/data/models/default.pt``.
+
+    Example:
+        >>> default_model_path().parts[-3:]
+        ('data', 'models', 'default.pt')
+    """
+    env = os.environ.get("KIPODE_DEFAULT_MODEL")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[1] / "data" / "models" / DEFAULT_MODEL_NAME
+
+
+def model_metadata(model: KeypointUNet, keypoints: dict, *, crop_size: int, names: dict | None = None,
+                   **extra: Any) -> dict:
+    """The metadata dict of a model: the architecture, the objects and their keypoints.
+
+    Args:
+        model: the network.
+        keypoints: ``{obj_id: (N, 3) keypoints in metres}`` for every id of ``model.obj_ids``.
+        crop_size: the crop side ``r`` the network was trained on.
+        names: optional ``{obj_id: name}``.
+        **extra: anything JSON-serialisable to add (step, epoch, history, args, ...).
+
+    Returns:
+        A JSON-serialisable dict.
+    """
+    names = names or {}
+    missing = [i for i in model.obj_ids if i not in keypoints]
+    if missing:
+        raise ValueError(f"keypoints: no keypoints for object ids {missing}")
+    kp = {}
+    for i in model.obj_ids:
+        k = torch.as_tensor(keypoints[i], dtype=torch.float64)
+        if tuple(k.shape) != (model.n_keypoints, 3):
+            raise ValueError(f"keypoints[{i}]: expected shape ({model.n_keypoints}, 3), got {tuple(k.shape)}")
+        kp[str(i)] = [[float(c) for c in row] for row in k.tolist()]
+    from kipode import __version__
+
+    meta = {
+        "objects": [{"name": str(names.get(i, f"obj_{i:06d}")), "obj_id": int(i)} for i in model.obj_ids],
+        "keypoints": kp,
+        "n_keypoints": model.n_keypoints,
+        "crop_size": int(crop_size),
+        "width": model.width,
+        "kipode_version": __version__,
+        "torch_version": torch.__version__,
+    }
+    meta.update(extra)
+    return meta
+
+
+def keypoints_from_meta(meta: dict) -> dict[int, torch.Tensor]:
+    """``{obj_id: (N, 3) float32 tensor}`` from a checkpoint's metadata (metres, object frame)."""
+    return {int(k): torch.tensor(v, dtype=torch.float32) for k, v in meta["keypoints"].items()}
+
+
+def save_checkpoint(path: str | Path, model: KeypointUNet, meta: dict, *, training: dict | None = None,
+                    half: bool = False) -> Path:
+    """Write a checkpoint atomically (temporary file + ``os.replace``).
+
+    Args:
+        path: the file to write; its folder is created.
+        model: the network whose ``state_dict`` is saved.
+        meta: JSON-serialisable metadata (see :func:`model_metadata`); must hold ``objects``,
+            ``keypoints``, ``n_keypoints``, ``crop_size`` and ``width``.
+        training: optional resume state (optimizer, scheduler, RNG, ...): plain containers and tensors.
+        half: store floating tensors as float16 (halves the file; loaded back as float32).
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    missing = [k for k in _REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(f"meta: missing keys {missing}")
+    meta = dict(meta, dtype="float16" if half else "float32", format_version=FORMAT_VERSION)
+    try:
+        meta_json = json.dumps(meta, allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"meta: must be JSON-serialisable without NaN ({err})") from err
+    state = {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu()
+        state[k] = v.half() if half and v.is_floating_point() else v.clone()
+    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "meta": meta_json, "state_dict": state}
+    if training is not None:
+        payload["training"] = training
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; give it the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict:
+    """Read and check a checkpoint file with ``torch.load(weights_only=True)``.
+
+    Args:
+        path: the file.
+        map_location: where tensors go.
+
+    Returns:
+        ``{"meta": dict, "state_dict": dict of float32 tensors, "training": dict or None}``.
+
+    Raises:
+        FileNotFoundError: naming the file.
+        CheckpointError: for a truncated, corrupted or foreign file, naming it and what is wrong.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint: no file at {path}")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - every failure here means the file can't be trusted
+        raise CheckpointError(f"{path}: cannot be read as a kipode checkpoint; the file is truncated, "
+                              f"corrupted or not a safe torch file ({type(err).__name__}: {err})") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        kind = type(payload).__name__
+        raise CheckpointError(f"{path}: not a kipode checkpoint (expected a dict with format={FORMAT!r}, "
+                              f"got a {kind}{' without that key' if isinstance(payload, dict) else ''})")
+    version = payload.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format version {version!r}; this kipode reads "
+                              f"version {FORMAT_VERSION}")
+    try:
+        meta = json.loads(payload["meta"])
+    except (KeyError, TypeError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{path}: the metadata is missing or not valid JSON ({err})") from err
+    missing = [k for k in _REQUIRED_META if k not in meta]
+    if missing:
+        raise CheckpointError(f"{path}: the metadata lacks {missing}")
+    state = payload.get("state_dict")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise CheckpointError(f"{path}: 'state_dict' must be a dict of tensors")
+    state = {k: v.float() if v.dtype == torch.float16 else v for k, v in state.items()}
+    return {"meta": meta, "state_dict": state, "training": payload.get("training")}
+
+
+def load_model(path: str | Path | None = None, *, device: str | torch.device = "cpu"
+               ) -> tuple[KeypointUNet, dict]:
+    """Build the network a checkpoint describes and load its weights, in evaluation mode.
+
+    Args:
+        path: a checkpoint file; ``None`` loads the shipped default model (:func:`default_model_path`).
+        device: where the model goes.
+
+    Returns:
+        ``(model, meta)``: the :class:`~kipode.model.KeypointUNet` and the metadata dict (objects,
+        keypoints, crop size, width, training step, ...; :func:`keypoints_from_meta` turns its
+        keypoints into tensors).
+
+    Raises:
+        FileNotFoundError: no such file (for the default model: says how to train one).
+        CheckpointError: the file is damaged or its tensors do not fit its metadata.
+    """
+    if path is None:
+        path = default_model_path()
+        if not path.is_file():
+            raise FileNotFoundError(f"the shipped default model is missing at {path}; train one with "
+                                    "`python -m kipode train --out DIR` (see data/models/README.md) "
+                                    "or pass a checkpoint path")
+    ckpt = load_checkpoint(path)
+    meta = ckpt["meta"]
+    try:
+        obj_ids = [int(o["obj_id"]) for o in meta["objects"]]
+        model = KeypointUNet(obj_ids, int(meta["n_keypoints"]), width=float(meta["width"]))
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: the metadata does not describe a valid network ({err})") from err
+    kp = meta["keypoints"]
+    bad = [i for i in obj_ids if str(i) not in kp or len(kp[str(i)]) != model.n_keypoints]
+    if bad:
+        raise CheckpointError(f"{path}: the metadata has no {model.n_keypoints} keypoints for objects {bad}")
+    own = model.state_dict()
+    missing = sorted(set(own) - set(ckpt["state_dict"]))
+    unexpected = sorted(set(ckpt["state_dict"]) - set(own))
+    wrong = [k for k in own if k in ckpt["state_dict"] and own[k].shape != ckpt["state_dict"][k].shape]
+    if missing or unexpected or wrong:
+        detail = (f"missing {missing[:4]}, unexpected {unexpected[:4]}, "
+                  f"wrong shape {[(k, tuple(ckpt['state_dict'][k].shape)) for k in wrong[:3]]}")
+        raise CheckpointError(f"{path}: the tensors do not match the network its metadata describes "
+                              f"(width={meta['width']}, {len(obj_ids)} objects, "
+                              f"N={meta['n_keypoints']}): {detail}")
+    model.load_state_dict(ckpt["state_dict"])
+    for k, v in model.state_dict().items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise CheckpointError(f"{path}: tensor {k} holds NaN or infinite values")
+    model.to(device).eval()
+    return model, meta

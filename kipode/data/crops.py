@@ -1,0 +1,289 @@
+"""The paper's crop protocol (Sec. 4), heatmap targets and a torch ``Dataset`` of crops.
+
+The protocol, for one annotated instance: take the tight box around the object's whole
+projection (visible and occluded parts: the instance's ``bbox_obj`` joined with the box of its
+projected keypoints), make it square and ``pad`` = 20 % larger, scale it by a factor uniform
+in ``1 +- scale_jitter`` (5 %), and shift it by a uniform random offset that keeps the tight box
+inside. The crop box (pixel *edge* coordinates) gives the affine map
+``A = kipode.camera.crop_matrix(box, r)`` that ``cv2.warpAffine`` applies, and the crop's
+intrinsics ``A @ K`` (:func:`kipode.camera.crop_intrinsics`). Before a large down-scale the
+region is first shrunk with ``cv2.INTER_AREA`` (no aliasing). The position estimate is the
+truth plus uniform noise of ``+- position_noise`` (10 mm) on each axis.
+
+Training (``augment=True``) adds a random rotation of the crop about its centre
+(``rotation_deg``), a wider scale jitter (``extra_scale``) and the photometric augmentations
+of :mod:`kipode.data.augment`. With a rotation the crop's ``K`` is ``A @ K`` for a rotating
+``A``, a valid projection matrix but no longer upper triangular.
+
+Targets: channel ``i`` is an isotropic Gaussian of ``sigma`` pixels at keypoint ``i``'s
+projection, normalised to sum 1 over the crop (a softmax of ``-d^2 / (2 sigma^2)``, so a
+keypoint outside the crop puts its mass on the nearest border pixels instead of dividing by 0).
+
+Example:
+    >>> import numpy as np, torch
+    >>> K = np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
+    >>> kp = torch.tensor([[0.02, 0.0, 0.0], [-0.02, 0.01, 0.0]])
+    >>> rgb = np.zeros((240, 320, 3), np.uint8)
+    >>> out = crop_record(rgb, K, np.eye(3), [0, 0, 0.5], kp, crop_size=32, seed=0)
+    >>> out["image"].shape, out["target"].shape, round(float(out["target"][0].sum()), 4)
+    (torch.Size([3, 32, 32]), torch.Size([2, 32, 32]), 1.0)
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from kipode._checks import as_tensor, check_shape
+from kipode.camera import crop_matrix
+from kipode.data.augment import photometric
+
+__all__ = ["crop_box", "crop_record", "gaussian_heatmaps", "CropDataset"]
+
+
+def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
+    """Gaussian heatmaps at 2-D points, each normalised to sum 1 over an ``size x size`` grid.
+
+    Args:
+        points_2d: ``(*, N, 2)`` pixel coordinates ``(u, v)``, pixel centres at integers.
+        size: the side ``r`` of the heatmaps.
+        sigma: the Gaussian's standard deviation in pixels.
+
+    Returns:
+        ``(*, N, r, r)`` float32 heatmaps, ``heatmap[..., i, v, u]``.
+
+    Example:
+        >>> h = gaussian_heatmaps(torch.tensor([[3.0, 5.0]]), 8, sigma=1.0)
+        >>> tuple(int(x) for x in np.unravel_index(int(h[0].argmax()), (8, 8)))
+        (5, 3)
+    """
+    pts = as_tensor(points_2d, "points_2d", dtype=torch.float32)
+    check_shape(pts, ("*", 2), "points_2d")
+    if not isinstance(size, int) or size < 1:
+        raise ValueError(f"size: must be a positive int, got {size!r}")
+    if not sigma > 0:
+        raise ValueError(f"sigma: must be positive (pixels), got {sigma!r}")
+    if not bool(torch.isfinite(pts).all()):
+        raise ValueError("points_2d: must be finite")
+    # The 2-D softmax of -d^2 / (2 sigma^2) factorises into two 1-D softmaxes (u and v).
+    g = torch.arange(size, dtype=torch.float32)
+    wu = torch.softmax(-((g - pts[..., 0:1]) ** 2) / (2 * sigma**2), dim=-1)  # (*, N, r) along u
+    wv = torch.softmax(-((g - pts[..., 1:2]) ** 2) / (2 * sigma**2), dim=-1)  # (*, N, r) along v
+    return wv[..., :, None] * wu[..., None, :]  # (*, N, r, r), [v, u]
+
+
+def _xywh_to_edges(bbox) -> np.ndarray:
+    x, y, w, h = (float(v) for v in bbox)
+    return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5])
+
+
+def crop_box(tight, rng: np.random.Generator, *, pad: float = 1.2, scale_jitter: float = 0.05) -> np.ndarray:
+    """The paper's crop box around a tight box: square, ``pad`` times larger, scale-jittered,
+    randomly shifted with the tight box kept inside.
+
+    Args:
+        tight: ``(left, top, right, bottom)`` in pixel edge coordinates.
+        rng: random generator.
+        pad: size of the square relative to the tight box's longer side (the paper: 1.2).
+        scale_jitter: the side is multiplied by a factor uniform in ``1 +- scale_jitter``.
+
+    Returns:
+        ``(4,)`` crop box ``(left, top, right, bottom)`` in pixel edge coordinates.
+    """
+    l, t, r, b = (float(v) for v in tight)
+    w, h = r - l, b - t
+    if not (w > 0 and h > 0):
+        raise ValueError(f"tight: needs right > left and bottom > top, got {tight!r}")
+    side = max(w, h) * pad * rng.uniform(1 - scale_jitter, 1 + scale_jitter)
+    cx, cy = (l + r) / 2, (t + b) / 2
+    # The shift keeps the tight box inside the crop (when the crop is larger than it).
+    cx += rng.uniform(-1, 1) * max(side - w, 0.0) / 2
+    cy += rng.uniform(-1, 1) * max(side - h, 0.0) / 2
+    return np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
+
+
+def _warp(rgb: np.ndarray, A: np.ndarray, size: int, side: float) -> np.ndarray:
+    """``cv2.warpAffine(rgb, A[:2], (size, size))``, area-shrinking the source region first when the
+    crop scales the image down by more than 2 (bilinear warping would alias)."""
+    scale = size / side  # crop pixels per image pixel
+    if scale >= 0.5:
+        return cv2.warpAffine(rgb, A[:2], (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    H, W = rgb.shape[:2]
+    Ainv = np.linalg.inv(A)
+    corners = np.array([[-0.5, -0.5, 1], [size - 0.5, -0.5, 1], [-0.5, size - 0.5, 1], [size - 0.5, size - 0.5, 1]])
+    img_corners = corners @ Ainv.T
+    x0 = int(np.clip(np.floor(img_corners[:, 0].min()) - 2, 0, W))
+    x1 = int(np.clip(np.ceil(img_corners[:, 0].max()) + 2, 0, W))
+    y0 = int(np.clip(np.floor(img_corners[:, 1].min()) - 2, 0, H))
+    y1 = int(np.clip(np.ceil(img_corners[:, 1].max()) + 2, 0, H))
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        return np.zeros((size, size) + rgb.shape[2:], dtype=rgb.dtype)
+    sub = rgb[y0:y1, x0:x1]
+    g = 2 * scale
+    nw, nh = max(1, int(round((x1 - x0) * g))), max(1, int(round((y1 - y0) * g)))
+    small = cv2.resize(sub, (nw, nh), interpolation=cv2.INTER_AREA)
+    gx, gy = nw / (x1 - x0), nh / (y1 - y0)
+    # image px -> sub px (shift) -> small px (u_s = g (u + 0.5) - 0.5, pixel centres at integers)
+    M = np.array([[gx, 0, gx * (0.5 - x0) - 0.5], [0, gy, gy * (0.5 - y0) - 0.5], [0, 0, 1]])
+    A_small = A @ np.linalg.inv(M)
+    return cv2.warpAffine(small, A_small[:2], (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=None, bbox_obj=None,
+                augment: bool = False, sigma: float = 1.0, position_noise: float = 0.010,
+                scale_jitter: float = 0.05, pad: float = 1.2, rotation_deg: float = 15.0,
+                extra_scale: float = 0.10) -> dict:
+    """Crop one object instance by the paper's protocol, with its heatmap targets.
+
+    Args:
+        rgb: ``(H, W, 3)`` uint8 image.
+        K: ``(3, 3)`` image intrinsics.
+        R: ``(3, 3)`` rotation ``cam_R_obj``; t: ``(3,)`` translation in metres.
+        keypoints: ``(N, 3)`` object-frame keypoints, metres.
+        crop_size: the crop's side ``r`` in pixels.
+        seed, rng: the randomness (an ``np.random.Generator`` or a seed for one; one of them).
+        bbox_obj: optional BOP box ``[x, y, w, h]`` of the whole silhouette; joined with the box of
+            the projected keypoints to form the tight box.
+        augment: add training augmentations (crop rotation, wider scale jitter, photometric).
+        sigma: the targets' standard deviation in crop pixels.
+        position_noise: half-width in metres of the uniform noise of ``t_est`` on each axis.
+        scale_jitter: the protocol's scale jitter (+- 5 %).
+        pad: crop side relative to the tight box's longer side (1.2).
+        rotation_deg, extra_scale: with ``augment``: the crop's rotation range (+- degrees) and a
+            further scale jitter.
+
+    Returns:
+        dict of ``image`` (3, r, r) float32 RGB in [0, 1]; ``target`` (N, r, r) float32; ``K`` (3, 3)
+        float32 crop intrinsics; ``R`` (3, 3), ``t`` (3,), ``t_est`` (3,) float32 (metres);
+        ``keypoints_2d`` (N, 2) float32 crop pixel coordinates; ``box`` (4,) float32 crop box
+        ``(left, top, right, bottom)`` in image pixel edge coordinates.
+    """
+    if rng is None:
+        rng = np.random.default_rng(seed)
+    elif seed is not None:
+        raise ValueError("seed, rng: give one of them, not both")
+    img = np.asarray(rgb)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"rgb: expected an (H, W, 3) image, got shape {img.shape}")
+    if not isinstance(crop_size, int) or crop_size < 4:
+        raise ValueError(f"crop_size: must be an int >= 4, got {crop_size!r}")
+    Km = as_tensor(K, "K", dtype=torch.float64)
+    Rm = as_tensor(R, "R", dtype=torch.float64)
+    tv = as_tensor(t, "t", dtype=torch.float64)
+    kp = as_tensor(keypoints, "keypoints", dtype=torch.float64)
+    check_shape(Km, (3, 3), "K")
+    check_shape(Rm, (3, 3), "R")
+    check_shape(tv, (3,), "t")
+    check_shape(kp, (None, 3), "keypoints")
+    Km, Rm, tv, kp = Km.numpy(), Rm.numpy(), tv.numpy(), kp.numpy()
+    P = kp @ Rm.T + tv  # (N, 3) camera frame
+    if (P[:, 2] <= 0).any():
+        raise ValueError("R, t: some keypoints lie behind the camera")
+    uvw = P @ Km.T
+    uv = uvw[:, :2] / uvw[:, 2:3]  # (N, 2) image pixels
+    tight = np.array([uv[:, 0].min() - 0.5, uv[:, 1].min() - 0.5, uv[:, 0].max() + 0.5, uv[:, 1].max() + 0.5])
+    if bbox_obj is not None and np.all(np.asarray(bbox_obj)[2:] > 0):
+        e = _xywh_to_edges(bbox_obj)
+        tight = np.array([min(tight[0], e[0]), min(tight[1], e[1]), max(tight[2], e[2]), max(tight[3], e[3])])
+    box = crop_box(tight, rng, pad=pad, scale_jitter=scale_jitter)
+    A = crop_matrix(torch.from_numpy(box), crop_size).numpy()
+    if augment:
+        # Rotate / rescale the crop about its centre; redraw (up to 10 times) while that would push a
+        # keypoint out of the crop, else keep the protocol's crop.
+        c = (crop_size - 1) / 2
+        shift = np.array([[1, 0, c], [0, 1, c], [0, 0, 1]])
+        for _ in range(10):
+            a = np.deg2rad(rng.uniform(-rotation_deg, rotation_deg)) if rotation_deg > 0 else 0.0
+            s = rng.uniform(1 - extra_scale, 1 + extra_scale) if extra_scale > 0 else 1.0
+            rot = np.array([[s * np.cos(a), -s * np.sin(a), 0], [s * np.sin(a), s * np.cos(a), 0], [0, 0, 1]])
+            A_aug = shift @ rot @ np.linalg.inv(shift) @ A
+            q = uv @ A_aug[:2, :2].T + A_aug[:2, 2]
+            if (q >= -0.5).all() and (q <= crop_size - 0.5).all():
+                A = A_aug
+                break
+    crop = _warp(img, A, crop_size, side=crop_size / float(np.sqrt(abs(np.linalg.det(A[:2, :2])))))
+    image = crop.astype(np.float32) / 255.0
+    if augment:
+        image = photometric(image, rng)
+    K_crop = A @ Km
+    uv_crop = uv @ A[:2, :2].T + A[:2, 2]
+    t_est = tv + rng.uniform(-position_noise, position_noise, 3)
+    return {
+        "image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))),
+        "target": gaussian_heatmaps(torch.from_numpy(uv_crop.astype(np.float32)), crop_size, sigma),
+        "K": torch.from_numpy(K_crop.astype(np.float32)),
+        "R": torch.from_numpy(Rm.astype(np.float32)),
+        "t": torch.from_numpy(tv.astype(np.float32)),
+        "t_est": torch.from_numpy(t_est.astype(np.float32)),
+        "keypoints_2d": torch.from_numpy(uv_crop.astype(np.float32)),
+        "box": torch.from_numpy(box.astype(np.float32)),
+    }
+
+
+class CropDataset(Dataset):
+    """A torch ``Dataset`` of crops of BOP records, by the paper's protocol, with heatmap targets.
+
+    Args:
+        records: a sequence of records with ``rgb``, ``K``, ``R``, ``t``, ``obj_id`` (and optionally
+            ``bbox_obj``), e.g. a :class:`kipode.data.bop.BopDataset`.
+        keypoints: ``{obj_id: (N, 3) keypoints in metres}``; the same ``N`` for every object.
+        crop_size: crop side ``r`` in pixels.
+        augment: training augmentations (see :func:`crop_record`); without, the evaluation protocol.
+        seed: item ``i`` draws from ``default_rng([seed, epoch, i])``: deterministic for
+            ``(seed, epoch, index)``; :meth:`set_epoch` changes the epoch (0 at first).
+        sigma, position_noise, scale_jitter: as in :func:`crop_record`.
+        **crop_kwargs: further keywords of :func:`crop_record` (``pad``, ``rotation_deg``, ``extra_scale``).
+
+    Each item is the dict of :func:`crop_record` plus ``"obj_id"`` (int); the default collate
+    stacks a batch.
+    """
+
+    def __init__(self, records, keypoints: dict, *, crop_size: int = 64, augment: bool = False, seed: int = 0,
+                 sigma: float = 1.0, position_noise: float = 0.010, scale_jitter: float = 0.05, **crop_kwargs):
+        self.records = records
+        if not isinstance(keypoints, dict) or not keypoints:
+            raise ValueError("keypoints: must be a non-empty dict {obj_id: (N, 3) tensor}")
+        self.keypoints = {}
+        n = None
+        for k, v in keypoints.items():
+            v = as_tensor(v, f"keypoints[{k}]", dtype=torch.float64)
+            check_shape(v, (None, 3), f"keypoints[{k}]")
+            if n is not None and v.shape[0] != n:
+                raise ValueError(f"keypoints: every object needs the same number of keypoints, got {n} and "
+                                 f"{v.shape[0]} (obj_id {k})")
+            n = v.shape[0]
+            self.keypoints[int(k)] = v
+        missing = sorted({int(r.obj_id) for r in records} - set(self.keypoints))
+        if missing:
+            raise ValueError(f"keypoints: no keypoints for obj_ids {missing} of the records; "
+                             f"given: {sorted(self.keypoints)}")
+        allowed = {"pad", "rotation_deg", "extra_scale"}
+        if set(crop_kwargs) - allowed:
+            raise TypeError(f"CropDataset: unexpected keywords {sorted(set(crop_kwargs) - allowed)}; "
+                            f"allowed: {sorted(allowed)}")
+        self.crop_size, self.augment, self.seed = int(crop_size), bool(augment), int(seed)
+        self.sigma, self.position_noise, self.scale_jitter = sigma, position_noise, scale_jitter
+        self.crop_kwargs = crop_kwargs
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Use the randomness of epoch ``epoch`` (new augmentations each epoch, still reproducible)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} crops")
+        i = i % len(self)
+        rec = self.records[i]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        out = crop_record(rec.rgb, rec.K, rec.R, rec.t, self.keypoints[int(rec.obj_id)],
+                          crop_size=self.crop_size, rng=rng, bbox_obj=getattr(rec, "bbox_obj", None),
+                          augment=self.augment, sigma=self.sigma, position_noise=self.position_noise,
+                          scale_jitter=self.scale_jitter, **self.crop_kwargs)
+        out["obj_id"] = int(rec.obj_id)
+        return out

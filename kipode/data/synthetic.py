@@ -1,0 +1,355 @@
+"""Synthetic training and test data, written as a BOP dataset.
+
+Each image shows one to a few of the given objects at uniformly random rotations, at
+distances that make them roughly ``size_px`` pixels across, in front of a random background
+(smooth noise, gradients, random shapes, stripes) and partly hidden by random occluders
+(boxes, spheres and cylinders that are not annotated). Lighting is random per image.
+
+Everything about image ``g`` (its objects, poses, background, light) is drawn from
+``numpy.random.default_rng([seed, g])``, so a dataset is reproducible from its seed, and an
+interrupted write resumes without loss: images whose annotations and rgb file are already
+on disk are skipped, the JSON files are rewritten atomically every ``flush_every`` images,
+and the settings are kept in ``kipode_synthetic.json`` so a resume with other settings fails
+loudly instead of mixing two datasets.
+
+Files follow the BOP format as bop_toolkit writes it (see :mod:`kipode.data.bop_io`):
+``{root}/models/obj_{id:06d}.ply`` + ``models_info.json``, ``{root}/camera.json``, and per scene
+``{root}/{split}/{scene_id:06d}/rgb/{im_id:06d}.jpg``, ``mask/`` and ``mask_visib/``
+``{im_id:06d}_{gt_idx:06d}.png``, ``scene_gt.json``, ``scene_camera.json``, ``scene_gt_info.json``
+(and ``depth/`` when ``write_depth``).
+
+Example:
+    >>> import tempfile
+    >>> from kipode.objects import make_object
+    >>> root = tempfile.mkdtemp()
+    >>> info = write_dataset(root, [make_object("can")], n_images=2, width=160, height=120,
+    ...                      K=[[266.7, 0, 79.5], [0, 266.9, 59.5], [0, 0, 1]], progress=False)
+    >>> info["n_images"], info["n_written"]
+    (2, 2)
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import trimesh
+from tqdm.auto import tqdm
+
+from kipode.data.bop_io import read_json, write_image, write_json_atomic, write_ply
+from kipode.objects import ObjectModel, default_objects
+from kipode.render import random_light, render_scene
+
+__all__ = ["YCBV_K", "write_dataset", "write_models", "random_background", "random_rotation",
+           "bbox_of_mask", "DEPTH_SCALE"]
+
+# YCB-V's intrinsics (BOP's camera_uw.json), the default camera, 640 x 480.
+YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
+DEPTH_SCALE = 0.1  # mm per depth unit, as in YCB-V's synthetic training data
+_SETTINGS_FILE = "kipode_synthetic.json"
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation drawn uniformly (Haar measure) from a unit quaternion with Gaussian entries."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def random_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A random (H, W, 3) uint8 background: smooth noise, a gradient, shapes or stripes."""
+    kind = rng.integers(4)
+    if kind == 0:  # smooth colour noise at a random scale
+        s = int(rng.integers(4, 40))
+        small = rng.random((max(2, height // s), max(2, width // s), 3)).astype(np.float32)
+        img = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
+        img = rng.random(3) * 0.6 + img * rng.uniform(0.3, 0.9)
+    elif kind == 1:  # a linear gradient between two colours
+        a, b = rng.random(3), rng.random(3)
+        ang = rng.uniform(0, 2 * np.pi)
+        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+        s = (np.cos(ang) * xx + np.sin(ang) * yy)
+        s = (s - s.min()) / max(float(s.max() - s.min()), 1e-6)
+        img = a * (1 - s[..., None]) + b * s[..., None]
+    elif kind == 2:  # random rectangles, circles and lines on a base colour
+        img = np.ones((height, width, 3), dtype=np.float32) * rng.random(3)
+        for _ in range(int(rng.integers(5, 30))):
+            col = tuple(float(c) for c in rng.random(3))
+            x, y = int(rng.integers(width)), int(rng.integers(height))
+            r = int(rng.integers(5, max(6, width // 4)))
+            shape = rng.integers(3)
+            if shape == 0:
+                cv2.rectangle(img, (x, y), (x + r, y + int(rng.integers(5, r + 6))), col, -1)
+            elif shape == 1:
+                cv2.circle(img, (x, y), r // 2, col, -1)
+            else:
+                cv2.line(img, (x, y), (int(rng.integers(width)), int(rng.integers(height))), col,
+                         int(rng.integers(1, 8)))
+    else:  # stripes or a checkerboard
+        period = rng.uniform(8, 80)
+        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+        ang = rng.uniform(0, np.pi)
+        s = np.cos(ang) * xx + np.sin(ang) * yy
+        m = (np.floor(s / period) % 2).astype(np.float32)
+        if rng.random() < 0.5:
+            m = np.abs(m - (np.floor((-np.sin(ang) * xx + np.cos(ang) * yy) / period) % 2))
+        a, b = rng.random(3), rng.random(3)
+        img = a * (1 - m[..., None]) + b * m[..., None]
+    img = img + rng.normal(0, rng.uniform(0, 0.04), img.shape)
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+def _random_occluder(rng: np.random.Generator) -> trimesh.Trimesh:
+    size = rng.uniform(0.02, 0.07)
+    kind = rng.integers(3)
+    if kind == 0:
+        mesh = trimesh.creation.box(extents=rng.uniform(0.3, 1.0, 3) * size)
+    elif kind == 1:
+        mesh = trimesh.creation.icosphere(subdivisions=1, radius=size / 2)
+    else:
+        mesh = trimesh.creation.cylinder(radius=size * rng.uniform(0.15, 0.5), height=size, sections=12)
+    if mesh.volume < 0:
+        mesh.invert()
+    colours = np.concatenate([rng.integers(0, 256, (len(mesh.faces), 3)), np.full((len(mesh.faces), 1), 255)],
+                             axis=1)
+    if rng.random() < 0.6:  # mostly one colour with a little variation
+        base = rng.integers(0, 256, 3)
+        colours[:, :3] = np.clip(base + rng.integers(-20, 21, (len(mesh.faces), 3)), 0, 255)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh=mesh, face_colors=colours.astype(np.uint8))
+    return mesh
+
+
+def bbox_of_mask(mask: np.ndarray) -> list[int]:
+    """BOP box ``[x, y, w, h]`` (pixels) of a boolean mask; ``[-1, -1, -1, -1]`` if it is empty."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def _bbox_of_projection(mesh: trimesh.Trimesh, R, t, K) -> list[int]:
+    """BOP box of the object's whole silhouette, even beyond the image (like bop_toolkit's bbox_obj)."""
+    P = np.asarray(mesh.vertices) @ R.T + t
+    uvw = P @ K.T
+    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    x0, y0 = int(np.ceil(u.min())), int(np.ceil(v.min()))
+    x1, y1 = int(np.floor(u.max())), int(np.floor(v.max()))
+    return [x0, y0, max(x1 - x0 + 1, 0), max(y1 - y0 + 1, 0)]
+
+
+def write_models(root, objects: list[ObjectModel]) -> Path:
+    """Write ``models/obj_{id:06d}.ply`` (mm, vertex colours or texture) and ``models_info.json``."""
+    models = Path(root) / "models"
+    models.mkdir(parents=True, exist_ok=True)
+    info = {}
+    for o in objects:
+        write_ply(models / f"obj_{o.obj_id:06d}.ply", o.mesh)
+        info[str(o.obj_id)] = o.models_info
+    write_json_atomic(models / "models_info.json", info)
+    write_json_atomic(models / "kipode_objects.json", {str(o.obj_id): o.name for o in objects})
+    return models
+
+
+def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px):
+    n_obj = len(objects)
+    lo, hi = objects_per_image
+    k = int(rng.integers(lo, min(hi, n_obj) + 1))
+    chosen = rng.choice(n_obj, size=k, replace=False)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    poses, placed = [], []
+    for j in chosen:
+        o = objects[j]
+        radius = o.models_info["diameter"] / 2000.0
+        for _ in range(20):  # keep objects from interpenetrating
+            z = f * 2 * radius / rng.uniform(*size_px)
+            u = rng.uniform(0.1, 0.9) * width
+            v = rng.uniform(0.1, 0.9) * height
+            t = np.linalg.inv(K) @ np.array([u, v, 1.0]) * z
+            if all(np.linalg.norm(t - t2) > 0.8 * (radius + r2) for t2, r2 in placed):
+                break
+        placed.append((t, radius))
+        poses.append((int(j), random_rotation(rng), t))
+    occ = []
+    for _ in range(int(rng.integers(occluders[0], occluders[1] + 1))):
+        j, _, t_target = poses[int(rng.integers(len(poses)))]
+        mesh = _random_occluder(rng)
+        radius = objects[j].models_info["diameter"] / 2000.0
+        # In front of the target, shifted sideways by up to about its radius.
+        z = t_target[2] - radius - rng.uniform(0.05, 0.3)
+        z = max(z, 0.2)
+        shift = rng.uniform(-1.2, 1.2, 2) * radius
+        t = np.array([t_target[0] + shift[0], t_target[1] + shift[1], 0.0])
+        t[:2] *= z / t_target[2]
+        t[2] = z
+        occ.append((mesh, random_rotation(rng), t))
+    return poses, occ
+
+
+def _make_image(g: int, seed: int, objects, K, width, height, objects_per_image, occluders, size_px):
+    rng = np.random.default_rng([seed, g])
+    poses, occ = _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px)
+    background = random_background(rng, width, height)
+    meshes = [objects[j].mesh for j, _, _ in poses] + [m for m, _, _ in occ]
+    Rs = [R for _, R, _ in poses] + [R for _, R, _ in occ]
+    ts = [t for _, _, t in poses] + [t for _, _, t in occ]
+    out = render_scene(meshes, Rs, ts, K, width, height, background=background,
+                       light=random_light(rng), ambient=float(rng.uniform(0.2, 0.55)))
+    return poses, out
+
+
+def _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px, image_format,
+              images_per_scene, write_depth):
+    return {"split": split, "seed": int(seed), "width": int(width), "height": int(height),
+            "cam_K": [float(x) for x in np.asarray(K).reshape(-1)],
+            "objects": {str(o.obj_id): o.name for o in objects},
+            "objects_per_image": list(objects_per_image), "occluders": list(occluders),
+            "size_px": [float(s) for s in size_px], "image_format": image_format,
+            "images_per_scene": int(images_per_scene), "write_depth": bool(write_depth)}
+
+
+def _dir_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str = "train",
+                  n_images: int = 1000, seed: int = 0, width: int = 640, height: int = 480, K=None,
+                  objects_per_image: tuple[int, int] = (1, 3), occluders: tuple[int, int] = (0, 2),
+                  size_px: tuple[float, float] = (100.0, 250.0), image_format: str = "jpg",
+                  images_per_scene: int = 1000, write_depth: bool = False, flush_every: int = 50,
+                  progress: bool = True) -> dict:
+    """Render a synthetic BOP dataset (resumable, reproducible from ``seed``).
+
+    Args:
+        root: the dataset folder (created if needed).
+        objects: the objects to show (default: :func:`kipode.objects.default_objects`).
+        split: split folder name, e.g. ``"train"`` or ``"test"``. Use different seeds for
+            different splits.
+        n_images: total number of images of the split (a resume may raise it to add images).
+        seed: the seed everything is drawn from.
+        width, height: image size in pixels.
+        K: ``(3, 3)`` intrinsics; default YCB-V's (:data:`YCBV_K`), which fits 640 x 480.
+        objects_per_image: inclusive range of annotated objects per image (each at most once).
+        occluders: inclusive range of unannotated occluders per image.
+        size_px: range of the objects' apparent size (diameter in pixels) they are placed at.
+        image_format: ``"jpg"`` (quality 95, small) or ``"png"`` (lossless).
+        images_per_scene: images per scene folder (BOP's scenes hold up to 1000).
+        write_depth: also write ``depth/`` (uint16 png, :data:`DEPTH_SCALE` mm per unit).
+        flush_every: rewrite the JSON files (atomically) after this many new images.
+        progress: show a tqdm progress bar and print a summary.
+
+    Returns:
+        dict with ``root``, ``split``, ``n_images``, ``n_written`` (this call), ``n_instances``,
+        ``bytes`` (size of the split folder), ``seconds`` and ``images_per_second`` (this call).
+    """
+    t_start = time.perf_counter()
+    root = Path(root)
+    objects = default_objects() if objects is None else list(objects)
+    if not objects:
+        raise ValueError("objects: need at least one object")
+    ids = [o.obj_id for o in objects]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"objects: obj_ids must be distinct, got {ids}")
+    if not isinstance(n_images, int | np.integer) or n_images < 0:
+        raise ValueError(f"n_images: must be a non-negative int, got {n_images!r}")
+    if image_format not in ("jpg", "png"):
+        raise ValueError(f"image_format: must be 'jpg' or 'png', got {image_format!r}")
+    lo, hi = objects_per_image
+    if not 1 <= lo <= hi:
+        raise ValueError(f"objects_per_image: need 1 <= low <= high, got {objects_per_image!r}")
+    if not 0 <= occluders[0] <= occluders[1]:
+        raise ValueError(f"occluders: need 0 <= low <= high, got {occluders!r}")
+    if not 0 < size_px[0] <= size_px[1]:
+        raise ValueError(f"size_px: need 0 < low <= high, got {size_px!r}")
+    if images_per_scene < 1:
+        raise ValueError(f"images_per_scene: must be positive, got {images_per_scene!r}")
+    K = YCBV_K if K is None else np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.allclose(K[2], [0, 0, 1]):
+        raise ValueError(f"K: must be a (3, 3) pinhole matrix with last row (0, 0, 1), got {K.tolist()}")
+
+    settings = _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px,
+                         image_format, images_per_scene, write_depth)
+    settings_path = root / split / _SETTINGS_FILE
+    if settings_path.exists():
+        old = read_json(settings_path)
+        if old != settings:
+            diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+            raise ValueError(f"{settings_path}: {root / split} holds a dataset made with other settings "
+                             f"(differing: {diff}); choose another root or split, or delete it")
+    (root / split).mkdir(parents=True, exist_ok=True)
+    write_models(root, objects)
+    write_json_atomic(root / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
+                                             "fx": float(K[0, 0]), "fy": float(K[1, 1]),
+                                             "height": int(height), "width": int(width)})
+    write_json_atomic(settings_path, settings)
+
+    n_written, n_instances = 0, 0
+    bar = tqdm(total=int(n_images), desc=f"{root.name}/{split}", disable=not progress, unit="img")
+    n_scenes = (int(n_images) + images_per_scene - 1) // images_per_scene
+    for scene_id in range(n_scenes):
+        scene = root / split / f"{scene_id:06d}"
+        for sub in ("rgb", "mask", "mask_visib") + (("depth",) if write_depth else ()):
+            (scene / sub).mkdir(parents=True, exist_ok=True)
+        files = {name: scene / f"{name}.json" for name in ("scene_gt", "scene_camera", "scene_gt_info")}
+        data = {name: (read_json(p) if p.exists() else {}) for name, p in files.items()}
+        for name, d in data.items():
+            if not isinstance(d, dict):
+                raise ValueError(f"{files[name]}: expected a JSON object keyed by image id")
+        pending = 0
+        im_ids = range(min(images_per_scene, int(n_images) - scene_id * images_per_scene))
+        for im_id in im_ids:
+            key = str(im_id)
+            rgb_path = scene / "rgb" / f"{im_id:06d}.{image_format}"
+            if all(key in d for d in data.values()) and rgb_path.exists():
+                n_instances += len(data["scene_gt"][key])
+                bar.update(1)
+                continue
+            g = scene_id * images_per_scene + im_id
+            poses, out = _make_image(g, seed, objects, K, width, height, objects_per_image, occluders, size_px)
+            gt, gt_info = [], []
+            for gt_idx, (j, R, t) in enumerate(poses):
+                o = objects[j]
+                full, visib = out.masks[gt_idx], out.masks_visib[gt_idx]
+                n_all, n_visib = int(full.sum()), int(visib.sum())
+                gt.append({"cam_R_m2c": [float(x) for x in R.reshape(-1)],
+                           "cam_t_m2c": [float(x) for x in t * 1000.0], "obj_id": int(o.obj_id)})
+                gt_info.append({"bbox_obj": _bbox_of_projection(o.mesh, R, t, K), "bbox_visib": bbox_of_mask(visib),
+                                "px_count_all": n_all, "px_count_valid": n_all, "px_count_visib": n_visib,
+                                "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0})
+                write_image(scene / "mask" / f"{im_id:06d}_{gt_idx:06d}.png", full.astype(np.uint8) * 255)
+                write_image(scene / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", visib.astype(np.uint8) * 255)
+            if write_depth:
+                d_units = np.round(out.depth * 1000.0 / DEPTH_SCALE)
+                write_image(scene / "depth" / f"{im_id:06d}.png", np.clip(d_units, 0, 65535).astype(np.uint16))
+            write_image(rgb_path, out.rgb)
+            data["scene_gt"][key] = gt
+            data["scene_gt_info"][key] = gt_info
+            data["scene_camera"][key] = {"cam_K": [float(x) for x in K.reshape(-1)], "depth_scale": DEPTH_SCALE}
+            n_written += 1
+            n_instances += len(gt)
+            pending += 1
+            bar.update(1)
+            if pending >= flush_every:
+                _flush(files, data)
+                pending = 0
+        _flush(files, data)
+    bar.close()
+    seconds = time.perf_counter() - t_start
+    size = _dir_bytes(root / split)
+    info = {"root": str(root), "split": split, "n_images": int(n_images), "n_written": n_written,
+            "n_instances": n_instances, "bytes": size, "seconds": seconds,
+            "images_per_second": n_written / seconds if seconds > 0 else float("nan")}
+    if progress:
+        print(f"{root / split}: {n_images} images ({n_written} new), {n_instances} object instances, "
+              f"{size / 1e6:.1f} MB, {seconds:.1f} s ({info['images_per_second']:.2f} images/s)")
+    return info
+
+
+def _flush(files: dict, data: dict) -> None:
+    # Sort keys numerically so the files read like bop_toolkit's.
+    for name, path in files.items():
+        d = data[name]
+        write_json_atomic(path, {k: d[k] for k in sorted(d, key=int)})

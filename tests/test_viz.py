@@ -1,0 +1,190 @@
+import math
+
+import matplotlib
+import numpy as np
+import pytest
+import torch
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from kipode import ShapeError  # noqa: E402
+from kipode.so3 import healpix_grid, random_rotations  # noqa: E402
+from kipode.viz import (  # noqa: E402
+    figure_to_png,
+    mollweide_coordinates,
+    plot_heatmaps,
+    plot_mean_ll,
+    plot_recursion_sweep,
+    plot_reliability,
+    plot_so3_distribution,
+)
+from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+def _axis_rot(axis: int, a: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(a), torch.sin(a)
+    o, z = torch.ones_like(a), torch.zeros_like(a)
+    if axis == 0:
+        m = [o, z, z, z, c, -s, z, s, c]
+    elif axis == 1:
+        m = [c, z, s, z, o, z, -s, z, c]
+    else:
+        m = [c, -s, z, s, c, z, z, z, o]
+    return torch.stack(m, -1).reshape(*a.shape, 3, 3)
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_mollweide_coordinates_reassemble_the_rotation(batch, dtype):
+    """R = Rz(lon) Ry(-lat) Rx(tilt) for random rotations, and the x-axis has (lon, lat)."""
+    g = torch.Generator().manual_seed(0)
+    n = int(np.prod(batch)) if batch else 1
+    R = random_rotations(n, generator=g, dtype=dtype).reshape(*batch, 3, 3)
+    lon, lat, tilt = mollweide_coordinates(R)
+    assert lon.shape == batch and lon.dtype == dtype
+    back = _axis_rot(2, lon) @ _axis_rot(1, -lat) @ _axis_rot(0, tilt)
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    torch.testing.assert_close(back, R, atol=tol, rtol=0)
+    x = R[..., :, 0]
+    torch.testing.assert_close(torch.cos(lat) * torch.cos(lon), x[..., 0], atol=tol, rtol=0)
+    assert bool((lat.abs() <= math.pi / 2).all()) and bool((tilt.abs() <= math.pi).all())
+
+
+def test_mollweide_tilt_is_a_turn_about_the_x_axis():
+    """Turning about the object's own x-axis moves only the tilt, by the same angle."""
+    R0 = random_rotations(1, generator=torch.Generator().manual_seed(3), dtype=torch.float64)[0]
+    lon0, lat0, tilt0 = mollweide_coordinates(R0)
+    R1 = R0 @ _axis_rot(0, torch.tensor(0.7, dtype=torch.float64))
+    lon1, lat1, tilt1 = mollweide_coordinates(R1)
+    torch.testing.assert_close((lon1, lat1), (lon0, lat0))
+    assert math.isclose(float((tilt1 - tilt0 + math.pi) % (2 * math.pi) - math.pi), 0.7, abs_tol=1e-9)
+
+
+def test_mollweide_coordinates_reject_bad_shape():
+    with pytest.raises(ShapeError, match="R"):
+        mollweide_coordinates(torch.zeros(4, 3))
+
+
+def _peaked(grid: torch.Tensor, centre: torch.Tensor, kappa: float) -> torch.Tensor:
+    cos = ((grid * centre).sum((-1, -2)) - 1) / 2  # cos of the angle to the centre
+    w = torch.exp(kappa * (cos - 1))
+    return w / w.sum()
+
+
+def test_plot_so3_distribution_draws_only_the_likely_cells():
+    grid = healpix_grid(2, dtype=torch.float64)
+    P = _peaked(grid, grid[100], kappa=40.0)
+    fig = plot_so3_distribution(grid, P, rotation_true=grid[100], threshold=0.01)
+    ax = fig.axes[0]
+    assert ax.name == "mollweide"
+    drawn = ax.collections[0].get_offsets().shape[0]
+    assert drawn == int((P >= 0.01 * P.max()).sum()) and 0 < drawn < grid.shape[0]
+    alphas = ax.collections[0].get_facecolors()[:, 3]
+    assert math.isclose(float(alphas.max()), 1.0) and float(alphas.min()) >= 0.01 - 1e-9
+    # the most probable cell is drawn last (on top), at the truth's coordinates
+    lon, lat, _ = mollweide_coordinates(grid[100])
+    np.testing.assert_allclose(ax.collections[0].get_offsets()[-1], [float(lon), float(lat)], atol=1e-9)
+    png = figure_to_png(fig)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_so3_distribution_caps_points_and_encodes_size():
+    grid = healpix_grid(3)
+    P = torch.ones(grid.shape[0])
+    fig = plot_so3_distribution(grid, P, max_points=500, encoding="size", marker_size=10.0,
+                                show_colorwheel=False)
+    coll = fig.axes[0].collections[0]
+    assert coll.get_offsets().shape[0] == 500
+    np.testing.assert_allclose(coll.get_sizes(), 10.0)
+    assert len(fig.axes) == 1
+
+
+def test_plot_so3_distribution_into_given_axes_and_errors():
+    grid = healpix_grid(1)
+    fig = Figure()
+    ax = fig.add_subplot(projection="mollweide")
+    out = plot_so3_distribution(grid, torch.rand(576), ax=ax, rotation_query=grid[0])
+    assert out is fig
+    with pytest.raises(ValueError, match="ax"):
+        plot_so3_distribution(grid, torch.rand(576), ax=Figure().add_subplot())
+    with pytest.raises(ShapeError, match="probabilities"):
+        plot_so3_distribution(grid, torch.rand(5))
+    with pytest.raises(ValueError, match="non-negative"):
+        plot_so3_distribution(grid, -torch.rand(576))
+    with pytest.raises(ValueError, match="all zero"):
+        plot_so3_distribution(grid, torch.zeros(576))
+    with pytest.raises(ValueError, match="encoding"):
+        plot_so3_distribution(grid, torch.rand(576), encoding="colour")
+
+
+def test_plot_heatmaps_marks_the_keypoints():
+    r, n = 24, 5
+    logh = torch.log_softmax(torch.randn(n, r * r, generator=torch.Generator().manual_seed(0)), -1)
+    logh = logh.reshape(n, r, r)
+    kp = torch.tensor([[3.0, 4.0], [10.0, 12.0], [20.0, 2.0], [0.0, 0.0], [5.0, 5.0]])
+    fig = plot_heatmaps(torch.rand(3, r, r), logh, kp, channels=(1, 2), reference_2d=kp + 1)
+    assert len(fig.axes) == 3
+    ax1 = fig.axes[1]
+    (ref_line, kp_line) = ax1.lines
+    np.testing.assert_allclose(kp_line.get_xydata()[0], kp[1].numpy())
+    np.testing.assert_allclose(ref_line.get_xydata()[0], kp[1].numpy() + 1)
+    # the image panel marks every chosen keypoint
+    assert len(fig.axes[0].lines) == 4
+    shown = ax1.images[0].get_array()
+    np.testing.assert_allclose(np.asarray(shown), logh[1].double().numpy())
+    # numpy HWC uint8 images work too
+    plot_heatmaps(np.zeros((r, r, 3), dtype=np.uint8), logh, channels=(0,))
+
+
+def test_plot_heatmaps_rejects_bad_input():
+    logh = torch.zeros(3, 8, 8)
+    with pytest.raises(ValueError, match="channels"):
+        plot_heatmaps(torch.rand(3, 8, 8), logh, channels=(3,))
+    with pytest.raises(ValueError, match="image"):
+        plot_heatmaps(torch.rand(3, 9, 9), logh)
+    with pytest.raises(ShapeError, match="keypoints_2d"):
+        plot_heatmaps(torch.rand(3, 8, 8), logh, torch.zeros(2, 2))
+
+
+def test_plot_reliability_lines_follow_the_data():
+    fig = plot_reliability([0.5, 0.9, 0.95], {"coupled": [0.7, 0.97, 1.0], "independent": [0.1, 0.2, 0.25]})
+    ax = fig.axes[0]
+    lines = {ln.get_label(): ln for ln in ax.lines}
+    np.testing.assert_allclose(lines["coupled"].get_ydata(), [0.7, 0.97, 1.0])
+    np.testing.assert_allclose(lines["calibrated"].get_ydata(), [0, 1])
+    with pytest.raises(ValueError, match="levels"):
+        plot_reliability([0.5, 1.0], {"a": [0.5, 1.0]})
+    with pytest.raises(ValueError, match="coupled"):
+        plot_reliability([0.5], {"coupled": [0.5, 0.6]})
+
+
+def test_plot_mean_ll_colours_bars_below_uniform():
+    fig = plot_mean_ll({"box": 5.0, "bowl": -3.0}, upper_bound=8.2)
+    bars = fig.axes[0].patches
+    heights = [b.get_height() for b in bars]
+    assert heights == [5.0, -3.0]
+    red = matplotlib.colors.to_rgba("tab:red")
+    assert bars[1].get_facecolor() == red and bars[0].get_facecolor() != red
+    grouped = plot_mean_ll({"coupled": {"box": 5.0, "can": 1.0}, "independent": {"box": -20.0}})
+    assert len(grouped.axes[0].patches) == 4  # a NaN bar where a method lacks an object
+    with pytest.raises(ValueError, match="per_object"):
+        plot_mean_ll({})
+
+
+def test_plot_recursion_sweep_draws_the_bound():
+    fig = plot_recursion_sweep([2, 3, 4, 5], {"coupled": [3.0, 4.0, 4.5, 4.7]})
+    lines = {ln.get_label(): ln for ln in fig.axes[0].lines}
+    bound = lines["upper bound log(M/pi^2)"].get_ydata()
+    np.testing.assert_allclose(bound, [math.log(72 * 8**s / math.pi**2) for s in (2, 3, 4, 5)])
+    np.testing.assert_allclose(np.round(bound, 1), [6.1, 8.2, 10.3, 12.4])
+    with pytest.raises(ValueError, match="mean_lls"):
+        plot_recursion_sweep([2, 3], [1.0])
