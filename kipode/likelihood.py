@@ -214,11 +214,16 @@ def _pixel_index(u: torch.Tensor, v: torch.Tensor, r: int, bilinear: bool):
 
 def _read(tables, idx, wu, wv):
     """Gather at flat ``idx`` and interpolate (``wu is None``: nearest, corner 00 only)."""
+    flat = idx.reshape(-1)
+
+    def at(t):  # index_select on a flat index: the fastest eager gather (no int64 copy)
+        return t.index_select(0, flat).view(idx.shape)
+
     if wu is None:
-        return tables[0][idx]
+        return at(tables[0])
     t00, t01, t10, t11 = tables
-    top = torch.lerp(t00[idx], t01[idx], wu)
-    bottom = torch.lerp(t10[idx], t11[idx], wu)
+    top = torch.lerp(at(t00), at(t01), wu)
+    bottom = torch.lerp(at(t10), at(t11), wu)
     return torch.lerp(top, bottom, wv)
 
 
@@ -373,7 +378,8 @@ def translation_offsets(steps: int = 11, extent: float = 0.010, *, dtype=None, d
     dtype = torch.get_default_dtype() if dtype is None else dtype
     if steps == 1:
         return torch.zeros(1, dtype=dtype, device=device)
-    return torch.linspace(-extent / 2, extent / 2, int(steps), dtype=torch.float64).to(dtype=dtype, device=device)
+    off = torch.linspace(-extent / 2, extent / 2, int(steps), dtype=torch.float64)
+    return off.to(dtype=dtype, device=device)
 
 
 def translation_grid(t_est, steps: int = 11, extent: float = 0.010) -> torch.Tensor:
@@ -401,21 +407,22 @@ def _grid_kernel(R, kp, t0, off, fx, fy, cx, cy, t00, t01, t10, t11, inv_tau, r:
     """``log sum_{k,l} exp(L(R, t0 + (off_k, off_l, 0)))`` for a chunk of rotations ``R (m, 3, 3)``.
 
     ``u`` depends on ``off_k`` only and ``v`` on ``off_l`` only: projections, indices and weights
-    are (m, N, T) each; only the gathers, the interpolation and the reduction are (m, N, T, T).
-    Runs eagerly or under ``torch.compile`` (all scalars are 0-d tensors).
+    are (m, T, N) each; only the gathers, the interpolation and the sum over keypoints run over
+    (m, T_y, T_x, N), keypoints last so that the compiled kernel vectorises over them. Runs
+    eagerly or under ``torch.compile`` (all scalars are 0-d tensors, so values never recompile).
     """
     X = torch.einsum("mij,nj->mni", R, kp) + t0  # (m, N, 3)
     iz = 1.0 / X[..., 2]  # depth is checked positive before the kernel runs
-    u = (fx * X[..., 0] * iz + cx)[..., None] + (fx * iz)[..., None] * off  # (m, N, T): x offsets
-    v = (fy * X[..., 1] * iz + cy)[..., None] + (fy * iz)[..., None] * off  # (m, N, T): y offsets
+    u = (fx * X[..., 0] * iz + cx)[:, None, :] + (fx * iz)[:, None, :] * off[:, None]  # (m, T_x, N)
+    v = (fy * X[..., 1] * iz + cy)[:, None, :] + (fy * iz)[:, None, :] * off[:, None]  # (m, T_y, N)
     iu, iv, wu, wv = _pixel_index(u, v, r, bilinear)
-    base = (torch.arange(kp.shape[0], device=R.device, dtype=torch.int32) * (r + 1) ** 2)[:, None]  # (N, 1)
-    idx = (base + iv * (r + 1))[..., :, None] + iu[..., None, :]  # (m, N, T_y, T_x)
+    base = torch.arange(kp.shape[0], device=R.device, dtype=torch.int32) * (r + 1) ** 2  # (N,)
+    idx = (base + iv * (r + 1))[:, :, None, :] + iu[:, None, :, :]  # (m, T_y, T_x, N)
     if bilinear:
-        val = _read((t00, t01, t10, t11), idx, wu[..., None, :], wv[..., :, None])
+        val = _read((t00, t01, t10, t11), idx, wu[:, None, :, :], wv[:, :, None, :])
     else:
         val = _read((t00,), idx, None, None)
-    L = val.sum(1) * inv_tau  # (m, T_y, T_x): Eq. 6 / Eq. 4 / tau
+    L = val.sum(-1) * inv_tau  # (m, T_y, T_x): Eq. 6 / Eq. 4 / tau
     return torch.logsumexp(L.flatten(1), -1)  # (m,)
 
 
@@ -428,12 +435,14 @@ def _compiled_kernel(device_type: str):
     if device_type in _COMPILE_FAILED:
         return None
     if device_type not in _COMPILED:
-        _COMPILED[device_type] = torch.compile(_grid_kernel, dynamic=False, fullgraph=True)
+        # indices are in range by construction (clamped, the floor row/column): skip inductor's checks
+        _COMPILED[device_type] = torch.compile(_grid_kernel, dynamic=False, fullgraph=True,
+                                               options={"assert_indirect_indexing": False})
     return _COMPILED[device_type]
 
 
 def _use_compile(compile, n_poses: int) -> bool:
-    """Resolve ``compile=None``: the environment's ``KIPODE_COMPILE`` (1/0), else big work outside quick mode."""
+    """Resolve ``compile=None``: ``KIPODE_COMPILE`` (1/0) if set, else big work outside quick mode."""
     if compile is not None:
         return bool(compile)
     flag = os.environ.get("KIPODE_COMPILE", "").strip().lower()
@@ -520,13 +529,20 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
 
     tables, _ = _prepare(h, dtype)
     scalars = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], torch.tensor(1.0 / tau, dtype=dtype, device=h.device)]
-    m = chunk_size if chunk_size is not None else max(1, (1 << 21) // (n * T * T))
-    if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
-        raise ValueError(f"chunk_size: must be a positive int, got {chunk_size!r}")
-    m = int(min(m, B))
     kernel = _grid_kernel
     if _use_compile(compile, B * T * T):
         kernel = _compiled_kernel(h.device.type) or _grid_kernel
+    m = chunk_size
+    if m is None:  # look-ups per chunk: ~0.5 M eager (cache), ~2 M compiled (fewer calls)
+        m = max(1, (1 << (19 if kernel is _grid_kernel else 21)) // (n * T * T))
+    if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
+        raise ValueError(f"chunk_size: must be a positive int, got {chunk_size!r}")
+    m = int(m) if kernel is not _grid_kernel else int(min(m, B))  # compiled: one static chunk shape
+    if kernel is not _grid_kernel:
+        # one (P, 4) table seen through 4 strided views: the compiled gather of a pixel's four
+        # corners then touches a single cache line (eager index_select prefers contiguous tables)
+        t4 = torch.stack(tables, -1)
+        tables = tuple(t4[:, c] for c in range(4))
     args = (kp, t_est, off, *scalars[:4], *tables, scalars[4], r, interpolation == "bilinear")
     out = torch.empty(B, dtype=dtype, device=h.device)
     with torch.no_grad():

@@ -324,6 +324,10 @@ def _shade(prep: _Prepared, R, face, bary, P_cam, light, ambient, K, t) -> np.nd
     return colour * (ambient + (1.0 - ambient) * lam)[:, None]
 
 
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+
+
 def _mip_levels(prep: _Prepared, R, t, K, face) -> np.ndarray:
     """Per fragment, the mip level of its face: log2 of texels per screen pixel."""
     uniq, inv = np.unique(face, return_inverse=True)
@@ -331,10 +335,10 @@ def _mip_levels(prep: _Prepared, R, t, K, face) -> np.ndarray:
     P = (prep.V[F] @ R.T + t)  # (U, 3, 3)
     uvw = P @ K.T
     xy = uvw[..., :2] / uvw[..., 2:3]
-    scr = np.abs(np.cross(xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0])) / 2
+    scr = np.abs(_cross2(xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0])) / 2
     H0, W0 = prep.mips[0].shape[:2]
     uv = prep.uv[F] * np.array([W0, H0])
-    tex = np.abs(np.cross(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0])) / 2
+    tex = np.abs(_cross2(uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0])) / 2
     ratio = np.sqrt(tex / np.maximum(scr, 1e-12))
     level = np.clip(np.floor(np.log2(np.maximum(ratio, 1.0))), 0, len(prep.mips) - 1).astype(np.int64)
     return level[inv]
@@ -386,12 +390,13 @@ def render_scene(meshes, Rs, ts, K, width: int, height: int, *, background=None,
 
     n_pix = width * height
     if background is None:
-        rgb = np.zeros((n_pix, 3), dtype=np.float64)
+        rgb = np.zeros((n_pix, 3), dtype=np.uint8)
     else:
         bg = np.asarray(background)
-        if bg.shape != (height, width, 3):
-            raise ValueError(f"background: expected shape ({height}, {width}, 3), got {bg.shape}")
-        rgb = bg.reshape(-1, 3).astype(np.float64) / 255.0
+        if bg.shape != (height, width, 3) or bg.dtype != np.uint8:
+            raise ValueError(f"background: expected a ({height}, {width}, 3) uint8 image, "
+                             f"got {bg.shape} {bg.dtype}")
+        rgb = bg.reshape(-1, 3).copy()
     depth = np.zeros(n_pix, dtype=np.float32)
     label = np.full(n_pix, -1, dtype=np.int16)
     depth[pix] = zf
@@ -404,13 +409,14 @@ def render_scene(meshes, Rs, ts, K, width: int, height: int, *, background=None,
         p = pix[m]
         ray = np.stack([p % width, p // width, np.ones(len(p))], axis=1) @ Kinv.T
         P_cam = ray * zf[m, None]
-        rgb[p] = _shade(prep, R, face[m], bary[m], P_cam, light, float(ambient), K, t)
+        colour = _shade(prep, R, face[m], bary[m], P_cam, light, float(ambient), K, t)
+        rgb[p] = np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8)
     masks = np.zeros((len(meshes), n_pix), dtype=bool)
     masks[frag_item, frag_pix] = True
     masks_visib = label[None] == np.arange(len(meshes), dtype=np.int16)[:, None]
     shape = (height, width)
     return SceneRender(
-        rgb=np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8).reshape(height, width, 3),
+        rgb=rgb.reshape(height, width, 3),
         depth=depth.reshape(shape), mask=(label >= 0).reshape(shape), label=label.reshape(shape),
         masks=masks.reshape(len(meshes), *shape), masks_visib=masks_visib.reshape(len(meshes), *shape))
 
@@ -468,12 +474,16 @@ def keypoint_visibility(points_cam, depth, K, *, tol: float = 0.01) -> torch.Ten
     u = np.round(uvw[:, 0] / uvw[:, 2]).astype(np.int64)
     v = np.round(uvw[:, 1] / uvw[:, 2]).astype(np.int64)
     z = P[front, 2]
-    ok = np.zeros(len(u), dtype=bool)
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    for du in (0, -1, 1):
-        for dv in (0, -1, 1):
-            uu, vv = np.clip(u + du, 0, W - 1), np.clip(v + dv, 0, H - 1)
-            d = D[vv, uu]
-            ok |= inside & (d > 0) & (z - d <= tol)
+    uc, vc = np.clip(u, 0, W - 1), np.clip(v, 0, H - 1)
+    d0 = D[vc, uc]
+    # Judge by the point's own pixel; only where that pixel is empty (a point on the silhouette's
+    # rim rounds to a pixel just outside it) look at the 8 neighbours.
+    near = np.zeros(len(u), dtype=bool)
+    for du in (-1, 0, 1):
+        for dv in (-1, 0, 1):
+            d = D[np.clip(v + dv, 0, H - 1), np.clip(u + du, 0, W - 1)]
+            near |= (d > 0) & (z - d <= tol)
+    ok = inside & np.where(d0 > 0, z - d0 <= tol, near)
     vis[np.nonzero(front)[0]] = ok
     return torch.from_numpy(vis).reshape(batch)

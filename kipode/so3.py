@@ -450,7 +450,7 @@ def rotmat_to_euler(convention: str, R, degrees: bool = False) -> torch.Tensor:
 
 
 def project_to_so3(M) -> torch.Tensor:
-    """The rotation nearest (Frobenius) to each ``3 x 3`` matrix ``(*, 3, 3)`` (roma's ``special_procrustes``)."""
+    """The rotation nearest (Frobenius) to each matrix ``(*, 3, 3)`` (roma's ``special_procrustes``)."""
     M = _float(M, "M")
     check_shape(M, ("*", 3, 3), "M")
     return roma.special_procrustes(M)

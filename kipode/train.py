@@ -216,8 +216,9 @@ def _rng_state() -> dict:
 def _set_rng_state(s: dict) -> None:
     torch.set_rng_state(s["torch"])
     random.setstate((s["python_version"], tuple(s["python"]), s["python_gauss"]))
-    np.random.set_state(("MT19937",  # noqa: NPY002 s["numpy"].numpy().astype(np.uint32), s["numpy_pos"],
-                         s["numpy_has_gauss"], s["numpy_gauss"]))
+    np_state = ("MT19937", s["numpy"].numpy().astype(np.uint32), s["numpy_pos"], s["numpy_has_gauss"],
+                s["numpy_gauss"])
+    np.random.set_state(np_state)  # noqa: NPY002 - the legacy global RNG, restored for resuming
 
 
 def _seed_everything(seed: int) -> None:
@@ -702,10 +703,10 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     """
     from tqdm.auto import tqdm
 
+    config.check()
     if config.quick or quick_mode():
         config = dataclasses.replace(quick_config(), **{k: getattr(config, k) for k in
                                                         ("out", "seed", "device", "resume", "dataset")})
-    config.check()
     log = log or (lambda s: tqdm.write(s, file=sys.stderr))
     if config.threads:
         torch.set_num_threads(config.threads)

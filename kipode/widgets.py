@@ -330,9 +330,10 @@ class PoseExplorer:
 
         name = self.names.get(oid, f"obj_{oid:06d}")
         kp_text = ", ".join(f"k{i}: {float(v):.3f}" for i, v in enumerate(per_kp))
+        eq = {"coupled": ", Eq. 6", "independent": ", Eq. 4"}.get(str(approx), "")
         self.loglik_label.value = (
-            f"<div><b>log-likelihood</b> of the turned pose ({html.escape(approx_label(approx))}, "
-            f"unnormalised): <b>{total:.3f}</b></div>"
+            f"<div><b>log-likelihood</b> of the turned pose: <b>{total:.3f}</b> "
+            f"({html.escape(approx_label(approx))}{eq}, unnormalised)</div>"
             f"<div>log density ln p(R | I) at its grid cell: {ll_pose:.3f} &nbsp; at the truth: "
             f"{ll_true:.3f} &nbsp; (uniform {UNIFORM_LL:.3f}, upper bound {upper_bound(recursion):.3f})</div>"
             f"<div style='font-size:85%'>per keypoint log p(k_i | I): {kp_text}</div>")

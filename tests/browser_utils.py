@@ -156,7 +156,7 @@ def image_stats(png: bytes) -> dict[str, float]:
         "width": rgb.shape[1],
         "height": rgb.shape[0],
         "std": round(float(flat.std(axis=0).max()), 3),
-        "varied": round(1.0 - counts.max() / len(flat), 4),
+        "varied": round(float(1.0 - counts.max() / len(flat)), 4),
     }
 
 
@@ -339,12 +339,27 @@ class NotebookPage:
     label: str
     messages: list[Message] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    kernel_sockets: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.shots = Path(self.shots)
         self.shots.mkdir(parents=True, exist_ok=True)
         self.page.on("console", lambda m: self.messages.append(Message(m.type, m.text)))
         self.page.on("pageerror", lambda e: self.messages.append(Message("pageerror", str(e))))
+        # The notebook's execution indicator reads "idle" before any kernel is connected, so
+        # readiness also waits for the page's websocket to a kernel.
+        self.page.on(
+            "websocket", lambda ws: "/api/kernels/" in ws.url and self.kernel_sockets.append(ws.url)
+        )
+
+    def kernel_idle(self) -> bool:
+        """True when the page is connected to a kernel and both kernel indicators read idle."""
+        status = self.page.locator(".jp-StatusBar-TextItem", has_text=re.compile(r"\| *Idle$"))
+        return bool(
+            self.kernel_sockets
+            and self.page.locator('.jp-Notebook-ExecutionIndicator[data-status="idle"]').count()
+            and status.count()
+        )
 
     # --- opening and running -------------------------------------------------------------------
 
@@ -360,12 +375,17 @@ class NotebookPage:
             self.server.url(f"lab/workspaces/{workspace}/tree/{urllib.parse.quote(path)}?reset"),
             timeout=timeout * 1000,
         )
-        deadline = t0 + timeout
+        deadline, idle_since = t0 + timeout, None
         while True:
             dialog = self.page.locator(".jp-Dialog")
             if dialog.count():
                 self._answer_dialog(dialog.first)
-            elif self.page.locator('.jp-Notebook-ExecutionIndicator[data-status="idle"]').count():
+                idle_since = None
+            elif not self.kernel_idle():
+                idle_since = None
+            elif idle_since is None:
+                idle_since = time.monotonic()
+            elif time.monotonic() - idle_since > 0.5:
                 break
             if time.monotonic() > deadline:
                 self.screenshot("failed-open")
@@ -593,7 +613,7 @@ def _settle(nb: NotebookPage, old_label: str, timeout: float) -> str:
         label = nb.text(EXPLORER_CLASSES["loglik"])
         if nb.text(EXPLORER_CLASSES["error"]) or nb.log_console_count():
             return label
-        idle = nb.page.locator('.jp-Notebook-ExecutionIndicator[data-status="idle"]').count() > 0
+        idle = nb.kernel_idle()
         if label != last:
             last, stable_since = label, time.monotonic()
         elif label != old_label and idle and time.monotonic() - stable_since > 0.5:

@@ -23,7 +23,8 @@ import numpy as np
 __all__ = ["random_gamma", "gaussian_blur", "gaussian_noise", "iso_noise", "colour_jitter", "photometric"]
 
 
-def random_gamma(img: np.ndarray, rng: np.random.Generator, low: float = 0.8, high: float = 1.25) -> np.ndarray:
+def random_gamma(img: np.ndarray, rng: np.random.Generator, low: float = 0.8,
+                 high: float = 1.25) -> np.ndarray:
     """``img ** gamma`` with ``gamma`` uniform in ``[low, high]``."""
     return np.power(np.clip(img, 0, 1), rng.uniform(low, high)).astype(np.float32)
 

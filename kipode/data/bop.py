@@ -194,8 +194,8 @@ class BopDataset:
                 raise ValueError(f"{folder / 'models_info.json'}: expected a JSON object keyed by obj_id")
             for k, v in raw.items():
                 if not str(k).isdigit() or not isinstance(v, dict) or "diameter" not in v:
-                    raise ValueError(f"{folder / 'models_info.json'}: entry {k!r} must be an obj_id with a dict "
-                                     "holding at least 'diameter' (mm)")
+                    raise ValueError(f"{folder / 'models_info.json'}: entry {k!r} must be an obj_id with "
+                                     "a dict holding at least 'diameter' (mm)")
                 self.models_info[int(k)] = v
         known = set(self.models_info) if self.models_info else None
         self.models = _Models(folder, self.models_info.keys())
@@ -244,8 +244,9 @@ class BopDataset:
             K, depth_scale = parse_camera(cam_all[key], f"{scene / 'scene_camera.json'} image {im_id}")
             gts, infos = gt_all[key], info_all[key]
             if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
-                raise ValueError(f"{scene}: image {im_id} has {len(gts) if isinstance(gts, list) else '?'} "
-                                 f"entries in scene_gt.json but {len(infos) if isinstance(infos, list) else '?'} "
+                n_gt = len(gts) if isinstance(gts, list) else "?"
+                n_info = len(infos) if isinstance(infos, list) else "?"
+                raise ValueError(f"{scene}: image {im_id} has {n_gt} entries in scene_gt.json but {n_info} "
                                  "in scene_gt_info.json")
             rgb_path = None
             for gt_idx, (gt, info) in enumerate(zip(gts, infos)):

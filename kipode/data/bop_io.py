@@ -73,7 +73,8 @@ def parse_pose(entry: dict, where: str) -> tuple[np.ndarray, np.ndarray, int]:
     translation that looks like metres (BOP files hold millimetres).
     """
     if not isinstance(entry, dict):
-        raise ValueError(f"{where}: expected a dict with cam_R_m2c, cam_t_m2c, obj_id; got {type(entry).__name__}")
+        raise ValueError(f"{where}: expected a dict with cam_R_m2c, cam_t_m2c, obj_id; "
+                         f"got {type(entry).__name__}")
     for key in ("cam_R_m2c", "cam_t_m2c", "obj_id"):
         if key not in entry:
             raise ValueError(f"{where}: missing key {key!r}")

@@ -67,11 +67,18 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
         raise ValueError(f"sigma: must be positive (pixels), got {sigma!r}")
     if not bool(torch.isfinite(pts).all()):
         raise ValueError("points_2d: must be finite")
-    # The 2-D softmax of -d^2 / (2 sigma^2) factorises into two 1-D softmaxes (u and v).
-    g = torch.arange(size, dtype=torch.float32)
-    wu = torch.softmax(-((g - pts[..., 0:1]) ** 2) / (2 * sigma**2), dim=-1)  # (*, N, r) along u
-    wv = torch.softmax(-((g - pts[..., 1:2]) ** 2) / (2 * sigma**2), dim=-1)  # (*, N, r) along v
-    return wv[..., :, None] * wu[..., None, :]  # (*, N, r, r), [v, u]
+    # The 2-D softmax of -d^2 / (2 sigma^2) factorises into two 1-D softmaxes (u and v). In numpy:
+    # torch's thread pool makes such tiny ops slow on a busy machine.
+    p = pts.numpy().astype(np.float64)
+    g = np.arange(size, dtype=np.float64)
+
+    def softmax_1d(x):  # (*, N, 1) -> (*, N, r)
+        logit = -((g - x) ** 2) / (2 * sigma**2)
+        e = np.exp(logit - logit.max(-1, keepdims=True))
+        return e / e.sum(-1, keepdims=True)
+
+    wu, wv = softmax_1d(p[..., 0:1]), softmax_1d(p[..., 1:2])
+    return torch.from_numpy((wv[..., :, None] * wu[..., None, :]).astype(np.float32))  # (*, N, r, r), [v, u]
 
 
 def _xywh_to_edges(bbox) -> np.ndarray:
@@ -109,10 +116,12 @@ def _warp(rgb: np.ndarray, A: np.ndarray, size: int, side: float) -> np.ndarray:
     crop scales the image down by more than 2 (bilinear warping would alias)."""
     scale = size / side  # crop pixels per image pixel
     if scale >= 0.5:
-        return cv2.warpAffine(rgb, A[:2], (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return cv2.warpAffine(rgb, A[:2], (size, size), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT)
     H, W = rgb.shape[:2]
     Ainv = np.linalg.inv(A)
-    corners = np.array([[-0.5, -0.5, 1], [size - 0.5, -0.5, 1], [-0.5, size - 0.5, 1], [size - 0.5, size - 0.5, 1]])
+    e = size - 0.5
+    corners = np.array([[-0.5, -0.5, 1], [e, -0.5, 1], [-0.5, e, 1], [e, e, 1]])  # crop edges
     img_corners = corners @ Ainv.T
     x0 = int(np.clip(np.floor(img_corners[:, 0].min()) - 2, 0, W))
     x1 = int(np.clip(np.ceil(img_corners[:, 0].max()) + 2, 0, W))
@@ -128,7 +137,8 @@ def _warp(rgb: np.ndarray, A: np.ndarray, size: int, side: float) -> np.ndarray:
     # image px -> sub px (shift) -> small px (u_s = g (u + 0.5) - 0.5, pixel centres at integers)
     M = np.array([[gx, 0, gx * (0.5 - x0) - 0.5], [0, gy, gy * (0.5 - y0) - 0.5], [0, 0, 1]])
     A_small = A @ np.linalg.inv(M)
-    return cv2.warpAffine(small, A_small[:2], (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.warpAffine(small, A_small[:2], (size, size), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT)
 
 
 def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=None, bbox_obj=None,
@@ -240,8 +250,9 @@ class CropDataset(Dataset):
     stacks a batch.
     """
 
-    def __init__(self, records, keypoints: dict, *, crop_size: int = 64, augment: bool = False, seed: int = 0,
-                 sigma: float = 1.0, position_noise: float = 0.010, scale_jitter: float = 0.05, **crop_kwargs):
+    def __init__(self, records, keypoints: dict, *, crop_size: int = 64, augment: bool = False,
+                 seed: int = 0, sigma: float = 1.0, position_noise: float = 0.010, scale_jitter: float = 0.05,
+                 **crop_kwargs):
         self.records = records
         if not isinstance(keypoints, dict) or not keypoints:
             raise ValueError("keypoints: must be a non-empty dict {obj_id: (N, 3) tensor}")

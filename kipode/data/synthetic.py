@@ -63,20 +63,22 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 def random_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A random (H, W, 3) uint8 background: smooth noise, a gradient, shapes or stripes."""
     kind = rng.integers(4)
+    f32 = np.float32
     if kind == 0:  # smooth colour noise at a random scale
         s = int(rng.integers(4, 40))
-        small = rng.random((max(2, height // s), max(2, width // s), 3)).astype(np.float32)
+        small = rng.random((max(2, height // s), max(2, width // s), 3), dtype=f32)
         img = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
-        img = rng.random(3) * 0.6 + img * rng.uniform(0.3, 0.9)
+        img = (rng.random(3, dtype=f32) * f32(0.6)) + img * f32(rng.uniform(0.3, 0.9))
     elif kind == 1:  # a linear gradient between two colours
-        a, b = rng.random(3), rng.random(3)
+        a, b = rng.random(3, dtype=f32), rng.random(3, dtype=f32)
         ang = rng.uniform(0, 2 * np.pi)
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-        s = (np.cos(ang) * xx + np.sin(ang) * yy)
+        s = (f32(np.cos(ang)) * np.arange(width, dtype=f32)[None, :]
+             + f32(np.sin(ang)) * np.arange(height, dtype=f32)[:, None])
         s = (s - s.min()) / max(float(s.max() - s.min()), 1e-6)
         img = a * (1 - s[..., None]) + b * s[..., None]
     elif kind == 2:  # random rectangles, circles and lines on a base colour
-        img = np.ones((height, width, 3), dtype=np.float32) * rng.random(3)
+        img = np.empty((height, width, 3), dtype=f32)
+        img[:] = rng.random(3, dtype=f32)
         for _ in range(int(rng.integers(5, 30))):
             col = tuple(float(c) for c in rng.random(3))
             x, y = int(rng.integers(width)), int(rng.integers(height))
@@ -90,17 +92,25 @@ def random_background(rng: np.random.Generator, width: int, height: int) -> np.n
                 cv2.line(img, (x, y), (int(rng.integers(width)), int(rng.integers(height))), col,
                          int(rng.integers(1, 8)))
     else:  # stripes or a checkerboard
-        period = rng.uniform(8, 80)
-        yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+        period = f32(rng.uniform(8, 80))
         ang = rng.uniform(0, np.pi)
-        s = np.cos(ang) * xx + np.sin(ang) * yy
-        m = (np.floor(s / period) % 2).astype(np.float32)
+        xx = np.arange(width, dtype=f32)[None, :]
+        yy = np.arange(height, dtype=f32)[:, None]
+        c, sn = f32(np.cos(ang)), f32(np.sin(ang))
+        m = np.floor((c * xx + sn * yy) / period) % 2
         if rng.random() < 0.5:
-            m = np.abs(m - (np.floor((-np.sin(ang) * xx + np.cos(ang) * yy) / period) % 2))
-        a, b = rng.random(3), rng.random(3)
+            m = np.abs(m - (np.floor((-sn * xx + c * yy) / period) % 2))
+        a, b = rng.random(3, dtype=f32), rng.random(3, dtype=f32)
         img = a * (1 - m[..., None]) + b * m[..., None]
-    img = img + rng.normal(0, rng.uniform(0, 0.04), img.shape)
-    return np.clip(img * 255, 0, 255).astype(np.uint8)
+    img = img * f32(255.0)
+    std = rng.uniform(0, 10.0)  # pixel noise, in grey levels
+    if std > 0.5:
+        # cv2's generator is much faster than numpy's here; seed it from ours (reproducible).
+        noise = np.empty(img.shape, dtype=f32)
+        cv2.setRNGSeed(int(rng.integers(2**31 - 1)))
+        cv2.randn(noise, 0.0, float(std))
+        img += noise
+    return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def _random_occluder(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -281,9 +291,9 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
                              f"(differing: {diff}); choose another root or split, or delete it")
     (root / split).mkdir(parents=True, exist_ok=True)
     write_models(root, objects)
-    write_json_atomic(root / "camera.json", {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE,
-                                             "fx": float(K[0, 0]), "fy": float(K[1, 1]),
-                                             "height": int(height), "width": int(width)})
+    camera = {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE, "fx": float(K[0, 0]),
+              "fy": float(K[1, 1]), "height": int(height), "width": int(width)}
+    write_json_atomic(root / "camera.json", camera)
     write_json_atomic(settings_path, settings)
 
     n_written, n_instances = 0, 0
@@ -308,7 +318,8 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
                 bar.update(1)
                 continue
             g = scene_id * images_per_scene + im_id
-            poses, out = _make_image(g, seed, objects, K, width, height, objects_per_image, occluders, size_px)
+            poses, out = _make_image(g, seed, objects, K, width, height, objects_per_image, occluders,
+                                     size_px)
             gt, gt_info = [], []
             for gt_idx, (j, R, t) in enumerate(poses):
                 o = objects[j]
@@ -316,18 +327,22 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
                 n_all, n_visib = int(full.sum()), int(visib.sum())
                 gt.append({"cam_R_m2c": [float(x) for x in R.reshape(-1)],
                            "cam_t_m2c": [float(x) for x in t * 1000.0], "obj_id": int(o.obj_id)})
-                gt_info.append({"bbox_obj": _bbox_of_projection(o.mesh, R, t, K), "bbox_visib": bbox_of_mask(visib),
+                gt_info.append({"bbox_obj": _bbox_of_projection(o.mesh, R, t, K),
+                                "bbox_visib": bbox_of_mask(visib),
                                 "px_count_all": n_all, "px_count_valid": n_all, "px_count_visib": n_visib,
                                 "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0})
-                write_image(scene / "mask" / f"{im_id:06d}_{gt_idx:06d}.png", full.astype(np.uint8) * 255)
-                write_image(scene / "mask_visib" / f"{im_id:06d}_{gt_idx:06d}.png", visib.astype(np.uint8) * 255)
+                name = f"{im_id:06d}_{gt_idx:06d}.png"
+                write_image(scene / "mask" / name, full.astype(np.uint8) * 255)
+                write_image(scene / "mask_visib" / name, visib.astype(np.uint8) * 255)
             if write_depth:
                 d_units = np.round(out.depth * 1000.0 / DEPTH_SCALE)
-                write_image(scene / "depth" / f"{im_id:06d}.png", np.clip(d_units, 0, 65535).astype(np.uint16))
+                write_image(scene / "depth" / f"{im_id:06d}.png",
+                            np.clip(d_units, 0, 65535).astype(np.uint16))
             write_image(rgb_path, out.rgb)
             data["scene_gt"][key] = gt
             data["scene_gt_info"][key] = gt_info
-            data["scene_camera"][key] = {"cam_K": [float(x) for x in K.reshape(-1)], "depth_scale": DEPTH_SCALE}
+            data["scene_camera"][key] = {"cam_K": [float(x) for x in K.reshape(-1)],
+                                         "depth_scale": DEPTH_SCALE}
             n_written += 1
             n_instances += len(gt)
             pending += 1

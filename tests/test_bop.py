@@ -1,0 +1,271 @@
+"""Tests of the BOP writer (kipode.data.synthetic) and reader (kipode.data.bop): round trips, resume,
+the occlusion filter, file checks, and reading a hand-made dataset laid out like T-LESS."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from kipode.data.bop import BopDataset
+from kipode.data.synthetic import _make_image, bbox_of_mask, write_dataset
+from kipode.keypoints import farthest_point_sampling
+from kipode.objects import make_object
+from kipode.render import render
+
+K_SMALL = np.array([[266.7, 0.0, 79.5], [0.0, 266.9, 59.5], [0.0, 0.0, 1.0]])  # YCB-V's camera, 160 x 120
+SMALL = dict(width=160, height=120, K=K_SMALL, progress=False)
+OBJS = [make_object("clamp"), make_object("can")]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bop")
+    info = write_dataset(root, OBJS, n_images=8, seed=5, occluders=(1, 2), write_depth=True,
+                         images_per_scene=5, **SMALL)
+    return root, info
+
+
+def _scene(root, scene_id=0):
+    return root / "train" / f"{scene_id:06d}"
+
+
+def test_layout_and_summary(dataset):
+    root, info = dataset
+    assert info["n_images"] == 8 and info["n_written"] == 8 and info["bytes"] > 0
+    assert info["images_per_second"] > 0
+    for name in ("models/obj_000002.ply", "models/obj_000003.ply", "models/models_info.json", "camera.json",
+                 "train/000000/scene_gt.json", "train/000000/scene_camera.json",
+                 "train/000000/scene_gt_info.json", "train/000001/rgb/000002.jpg",
+                 "train/000000/mask/000000_000000.png", "train/000000/mask_visib/000000_000000.png",
+                 "train/000000/depth/000000.png"):
+        assert (root / name).exists(), name
+    gt = json.loads((_scene(root, 1) / "scene_gt.json").read_text())
+    assert sorted(gt, key=int) == ["0", "1", "2"]  # 8 images in scenes of 5
+
+
+def test_round_trip_poses_and_intrinsics(dataset):
+    root, _ = dataset
+    ds = BopDataset(root, split="train", max_occlusion=None)
+    assert len(ds) == ds.n_instances
+    seen = 0
+    for scene_id in (0, 1):
+        for im_id in range(5 if scene_id == 0 else 3):
+            poses, _ = _make_image(scene_id * 5 + im_id, 5, OBJS, K_SMALL, 160, 120, (1, 3), (1, 2),
+                                   (100.0, 250.0))
+            recs = [r for r in ds if r.scene_id == scene_id and r.im_id == im_id]
+            assert len(recs) == len(poses)
+            for r, (j, R, t) in zip(recs, poses):
+                assert r.obj_id == OBJS[j].obj_id
+                assert np.allclose(r.R, R, atol=1e-12) and np.allclose(r.t, t, atol=1e-12)  # metres
+                assert np.allclose(r.K, K_SMALL)
+                seen += 1
+    assert seen == len(ds)
+
+
+def test_gt_info_agrees_with_the_masks(dataset):
+    root, _ = dataset
+    info = json.loads((_scene(root) / "scene_gt_info.json").read_text())
+    for r in BopDataset(root, split="train", max_occlusion=None, scene_ids=[0]):
+        entry = info[str(r.im_id)][r.gt_idx]
+        full, visib = r.mask, r.mask_visib
+        assert full.shape == (120, 160) and not (visib & ~full).any()
+        assert entry["px_count_all"] == full.sum() and entry["px_count_visib"] == visib.sum()
+        assert entry["visib_fract"] == pytest.approx(visib.sum() / max(full.sum(), 1))
+        assert entry["bbox_visib"] == bbox_of_mask(visib)
+        if full.any():  # bbox_obj is the whole projection's box: it holds the in-image silhouette
+            x, y, w, h = entry["bbox_obj"]
+            ys, xs = np.nonzero(full)
+            assert x <= xs.min() and y <= ys.min() and xs.max() < x + w and ys.max() < y + h
+
+
+def test_depth_and_keypoints_agree_with_the_poses(dataset):
+    root, _ = dataset
+    ds = BopDataset(root, split="train")
+    kp = {o.obj_id: farthest_point_sampling(o.mesh, 16, seed=0).double().numpy() for o in OBJS}
+    for r in list(ds)[:6]:
+        depth = r.depth
+        assert depth.dtype == np.float32 and depth.shape == (120, 160)
+        P = kp[r.obj_id] @ r.R.T + r.t
+        uvw = P @ r.K.T
+        u, v = np.round(uvw[:, 0] / uvw[:, 2]).astype(int), np.round(uvw[:, 1] / uvw[:, 2]).astype(int)
+        ok = (u >= 1) & (u < 159) & (v >= 1) & (v < 119)
+        m = r.mask
+        uu, vv = u[ok], v[ok]
+        near = m[vv, uu] | m[vv - 1, uu] | m[vv + 1, uu] | m[vv, uu - 1] | m[vv, uu + 1]
+        assert near.all()  # keypoint projections fall on the full mask
+        # The stored depth (0.1 mm units) equals the pose's own render where the object is seen.
+        own = render(ds.models[r.obj_id], r.R, r.t, r.K, 160, 120).depth
+        vis = r.mask_visib & (own > 0)
+        assert np.abs(depth[vis] - own[vis]).max() < 2e-4
+
+
+def test_models_round_trip(dataset):
+    root, _ = dataset
+    ds = BopDataset(root, split="train")
+    assert sorted(ds.models) == [2, 3] and ds.models_info[2]["diameter"] == pytest.approx(
+        OBJS[0].models_info["diameter"])
+    for o in OBJS:
+        loaded = ds.models[o.obj_id]
+        assert np.allclose(loaded.bounds, o.mesh.bounds, atol=1e-6)  # mm in the file, metres here
+        R = np.array([[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]])
+        a = render(o.mesh, R, [0, 0, 0.5], K_SMALL, 160, 120)
+        b = render(loaded, R, [0, 0, 0.5], K_SMALL, 160, 120)
+        assert (a.mask != b.mask).sum() <= 0.01 * a.mask.sum()
+        assert np.median(np.abs(a.rgb.astype(int) - b.rgb)[a.mask & b.mask]) <= 2
+
+
+def test_textured_model_round_trip(tmp_path):
+    box = make_object("box")
+    write_dataset(tmp_path, [box], n_images=1, **SMALL)
+    assert (tmp_path / "models" / "obj_000001.png").exists()
+    loaded = BopDataset(tmp_path, split="train", max_occlusion=None).models[1]
+    assert loaded.visual.kind == "texture"
+    R = np.array([[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]])
+    a = render(box.mesh, R, [0, 0, 0.5], K_SMALL, 160, 120)
+    b = render(loaded, R, [0, 0, 0.5], K_SMALL, 160, 120)
+    assert np.median(np.abs(a.rgb.astype(int) - b.rgb)[a.mask & b.mask]) <= 2
+
+
+def test_occlusion_filter_and_object_filter(dataset):
+    root, _ = dataset
+    all_recs = BopDataset(root, split="train", max_occlusion=None)
+    kept = BopDataset(root, split="train")  # the paper's filter: visible and at most 95 % occluded
+    want = [r for r in all_recs if r.px_count_visib > 0 and r.visib_fract >= 0.05 - 1e-12]
+    assert [(r.scene_id, r.im_id, r.gt_idx) for r in kept] == [(r.scene_id, r.im_id, r.gt_idx) for r in want]
+    strict = BopDataset(root, split="train", max_occlusion=0.5)
+    assert all(r.visib_fract >= 0.5 for r in strict) and len(strict) <= len(kept)
+    only = BopDataset(root, split="train", obj_ids=[3])
+    assert {r.obj_id for r in only} == {3} and len(only) == sum(r.obj_id == 3 for r in kept)
+    with pytest.raises(ValueError, match="available"):
+        BopDataset(root, split="train", obj_ids=[9])
+    with pytest.raises(ValueError, match="max_occlusion"):
+        BopDataset(root, split="train", max_occlusion=1.5)
+
+
+def test_resume_without_loss(tmp_path):
+    full = tmp_path / "full"
+    write_dataset(full, OBJS, n_images=6, seed=2, **SMALL)
+    part = tmp_path / "part"
+    write_dataset(part, OBJS, n_images=6, seed=2, **SMALL)
+    # Simulate an interruption after image 3: later annotations gone, image 4's file written.
+    scene = part / "train" / "000000"
+    for name in ("scene_gt", "scene_camera", "scene_gt_info"):
+        p = scene / f"{name}.json"
+        d = json.loads(p.read_text())
+        p.write_text(json.dumps({k: v for k, v in d.items() if int(k) < 4}))
+    (scene / "rgb" / "000005.jpg").unlink()
+    info = write_dataset(part, OBJS, n_images=6, seed=2, **SMALL)
+    assert info["n_written"] == 2
+    names = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "rgb/000004.jpg", "rgb/000005.jpg")
+    for name in names:
+        assert (scene / name).read_bytes() == (full / "train" / "000000" / name).read_bytes(), name
+    # Growing the dataset adds images; changing its settings is refused.
+    assert write_dataset(part, OBJS, n_images=7, seed=2, **SMALL)["n_written"] == 1
+    with pytest.raises(ValueError, match="other settings"):
+        write_dataset(part, OBJS, n_images=7, seed=3, **SMALL)
+
+
+def test_writer_argument_errors(tmp_path):
+    with pytest.raises(ValueError, match="image_format"):
+        write_dataset(tmp_path, OBJS, n_images=1, image_format="bmp", **SMALL)
+    with pytest.raises(ValueError, match="objects_per_image"):
+        write_dataset(tmp_path, OBJS, n_images=1, objects_per_image=(0, 2), **SMALL)
+    with pytest.raises(ValueError, match="obj_ids"):
+        write_dataset(tmp_path, [OBJS[0], OBJS[0]], n_images=1, **SMALL)
+
+
+@pytest.fixture
+def copy(dataset, tmp_path):
+    root, _ = dataset
+    dst = tmp_path / "copy"
+    shutil.copytree(root, dst)
+    return dst
+
+
+def _edit(path, fn):
+    d = json.loads(path.read_text())
+    fn(d)
+    path.write_text(json.dumps(d))
+
+
+def test_truncated_json_names_the_file(copy):
+    p = _scene(copy) / "scene_gt.json"
+    p.write_text(p.read_text()[:-40])
+    with pytest.raises(ValueError, match=r"scene_gt\.json: truncated JSON"):
+        BopDataset(copy, split="train")
+
+
+def test_missing_image_names_the_folder(copy):
+    (_scene(copy) / "rgb" / "000000.jpg").unlink()
+    with pytest.raises(FileNotFoundError, match="im_id 0"):
+        BopDataset(copy, split="train", max_occlusion=None)
+
+
+def test_unknown_obj_id(copy):
+    _edit(_scene(copy) / "scene_gt.json", lambda d: d["0"][0].update(obj_id=42))
+    with pytest.raises(ValueError, match="unknown obj_id 42"):
+        BopDataset(copy, split="train")
+
+
+def test_metres_instead_of_millimetres(copy):
+    _edit(_scene(copy) / "scene_gt.json", lambda d: d["0"][0].update(cam_t_m2c=[0.01, 0.02, 0.5]))
+    with pytest.raises(ValueError, match="look like metres"):
+        BopDataset(copy, split="train")
+
+
+def test_not_a_rotation(copy):
+    _edit(_scene(copy) / "scene_gt.json", lambda d: d["0"][0].update(cam_R_m2c=[2, 0, 0, 0, 1, 0, 0, 0, 1]))
+    with pytest.raises(ValueError, match="not a rotation"):
+        BopDataset(copy, split="train")
+
+
+def test_wrong_shapes_and_missing_keys(copy):
+    _edit(_scene(copy) / "scene_camera.json", lambda d: d["1"].update(cam_K=[1, 2, 3]))
+    with pytest.raises(ValueError, match="cam_K.*9 numbers"):
+        BopDataset(copy, split="train")
+    _edit(_scene(copy) / "scene_camera.json", lambda d: d.pop("1"))
+    with pytest.raises(ValueError, match="scene_camera.json: no entry for image 1"):
+        BopDataset(copy, split="train")
+
+
+def test_missing_split_lists_what_is_there(copy):
+    with pytest.raises(FileNotFoundError, match="train"):
+        BopDataset(copy, split="test")
+
+
+def test_reads_a_tless_like_layout(tmp_path):
+    """A hand-made dataset: models_cad/, png rgb (grey-scale), no masks or depth, integer mm poses."""
+    root = tmp_path / "tless"
+    scene = root / "test_primesense" / "000001"
+    (scene / "rgb").mkdir(parents=True)
+    (root / "models_cad").mkdir()
+    (root / "models_cad" / "models_info.json").write_text(json.dumps(
+        {"1": {"diameter": 63.5, "min_x": -17.5, "min_y": -17.5, "min_z": -30.0, "size_x": 35.0,
+               "size_y": 35.0, "size_z": 60.0,
+               "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}}))
+    K = [1075.65, 0.0, 360.0, 0.0, 1073.90, 270.0, 0.0, 0.0, 1.0]
+    (scene / "scene_camera.json").write_text(json.dumps({"3": {"cam_K": K, "depth_scale": 0.1, "elev": 45}}))
+    R = [1, 0, 0, 0, -1, 0, 0, 0, -1]
+    (scene / "scene_gt.json").write_text(json.dumps(
+        {"3": [{"cam_R_m2c": R, "cam_t_m2c": [10, -20, 650], "obj_id": 1},
+               {"cam_R_m2c": R, "cam_t_m2c": [100, 20, 700], "obj_id": 1}]}))
+    info = {"bbox_obj": [300, 200, 60, 90], "bbox_visib": [300, 200, 60, 90], "px_count_all": 4000,
+            "px_count_valid": 3900, "px_count_visib": 3000, "visib_fract": 0.75}
+    hidden = dict(info, px_count_visib=40, visib_fract=0.01, bbox_visib=[310, 210, 5, 8])
+    (scene / "scene_gt_info.json").write_text(json.dumps({"3": [info, hidden]}))
+    cv2.imwrite(str(scene / "rgb" / "000003.png"), np.full((540, 720), 90, np.uint8))
+    ds = BopDataset(root, split="test_primesense")
+    assert len(ds) == 1 and ds.n_instances == 2  # the 99 % occluded instance is filtered out
+    r = ds[0]
+    assert (r.scene_id, r.im_id, r.gt_idx, r.obj_id) == (1, 3, 0, 1)
+    assert np.allclose(r.t, [0.010, -0.020, 0.650]) and np.allclose(r.R, np.diag([1.0, -1.0, -1.0]))
+    assert np.allclose(r.K.reshape(-1), K)
+    assert r.rgb.shape == (540, 720, 3) and (r.rgb == 90).all()
+    assert r.depth is None and r.mask is None and r.mask_visib is None
+    assert list(r.bbox_obj) == [300, 200, 60, 90] and r.visib_fract == 0.75
+    assert ds.models_info[1]["diameter"] == 63.5
+    assert ds.models.path(1).name == "obj_000001.ply"

@@ -1,0 +1,195 @@
+"""Tests of kipode.checkpoint: round trips, float16 storage, atomic writes, and clear errors."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+import kipode.checkpoint as ck
+from kipode.checkpoint import (
+    CheckpointError,
+    default_model_path,
+    keypoints_from_meta,
+    load_checkpoint,
+    load_model,
+    model_metadata,
+    save_checkpoint,
+)
+from kipode.model import KeypointUNet
+
+
+def _model(width=0.25, ids=(1, 3), n=4, seed=0):
+    torch.manual_seed(seed)
+    model = KeypointUNet(list(ids), n_keypoints=n, width=width)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    return model.eval()
+
+
+def _meta(model, **extra):
+    kp = {i: torch.randn(model.n_keypoints, 3, dtype=torch.float64) * 0.05 for i in model.obj_ids}
+    return model_metadata(model, kp, crop_size=32, names={1: "box", 3: "can"}, **extra), kp
+
+
+def test_round_trip(tmp_path):
+    model = _model()
+    meta, kp = _meta(model, step=12, history={"train": [{"step": 1, "loss": 3.5}]})
+    path = save_checkpoint(tmp_path / "sub" / "m.pt", model, meta)
+    loaded, meta2 = load_model(path)
+    assert not loaded.training and loaded.obj_ids == (1, 3) and loaded.width == 0.25
+    assert meta2["step"] == 12 and meta2["crop_size"] == 32 and meta2["dtype"] == "float32"
+    assert [o["name"] for o in meta2["objects"]] == ["box", "can"]
+    for i, k in keypoints_from_meta(meta2).items():
+        torch.testing.assert_close(k, kp[i].float())
+    x = torch.rand(2, 3, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, [3, 1]), model(x, [3, 1]), rtol=0, atol=0)
+    assert oct(os.stat(path).st_mode & 0o777) != oct(0o600)  # not left private by mkstemp
+    assert [p.name for p in path.parent.iterdir()] == ["m.pt"]  # no temporary file left
+
+
+def test_half_storage_is_smaller_and_close(tmp_path):
+    model = _model()
+    meta, _ = _meta(model)
+    full = save_checkpoint(tmp_path / "f.pt", model, meta)
+    half = save_checkpoint(tmp_path / "h.pt", model, meta, half=True)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    loaded, meta2 = load_model(half)
+    assert meta2["dtype"] == "float16"
+    for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
+        assert b.dtype == a.dtype, k
+        if a.is_floating_point():
+            torch.testing.assert_close(b, a, atol=1e-3, rtol=1e-3)
+
+
+def test_training_state_round_trip(tmp_path):
+    model = _model()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    model(torch.rand(2, 3, 32, 32), [1, 3]).sum().backward()
+    opt.step()
+    meta, _ = _meta(model)
+    path = save_checkpoint(tmp_path / "last.pt", model, meta,
+                           training={"optimizer": opt.state_dict(), "rng": torch.get_rng_state(), "step": 1})
+    tr = load_checkpoint(path)["training"]
+    opt2 = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    opt2.load_state_dict(tr["optimizer"])
+    s1, s2 = opt.state_dict()["state"], opt2.state_dict()["state"]
+    assert all(torch.equal(s1[i]["exp_avg"], s2[i]["exp_avg"]) for i in s1)
+    assert tr["step"] == 1 and torch.equal(tr["rng"], torch.get_rng_state())
+
+
+def test_interrupted_save_keeps_the_old_file(tmp_path, monkeypatch):
+    model = _model()
+    meta, _ = _meta(model)
+    path = save_checkpoint(tmp_path / "m.pt", model, meta)
+    before = path.read_bytes()
+
+    def broken_save(obj, f, *a, **k):
+        f.write(b"PK\x03\x04 half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ck.torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, _model(seed=5), meta)
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.pt"]
+
+
+def test_truncated_and_corrupted_files(tmp_path):
+    model = _model()
+    meta, _ = _meta(model)
+    good = save_checkpoint(tmp_path / "good.pt", model, meta).read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match=r"trunc\.pt: cannot be read.*truncated"):
+        load_model(tmp_path / "trunc.pt")
+    (tmp_path / "noise.pt").write_bytes(os.urandom(4096))
+    with pytest.raises(CheckpointError, match=r"noise\.pt"):
+        load_checkpoint(tmp_path / "noise.pt")
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_model(tmp_path / "missing.pt")
+
+
+def test_foreign_and_unsafe_files(tmp_path):
+    model = _model()
+    torch.save(model.state_dict(), tmp_path / "plain.pt")
+    with pytest.raises(CheckpointError, match="not a kipode checkpoint"):
+        load_model(tmp_path / "plain.pt")
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("this must never run",))
+
+    buf = io.BytesIO()
+    torch.save({"format": ck.FORMAT, "x": Evil()}, buf)
+    (tmp_path / "evil.pt").write_bytes(buf.getvalue())
+    with pytest.raises(CheckpointError, match="not a safe torch file|cannot be read"):
+        load_checkpoint(tmp_path / "evil.pt")
+
+
+def test_mismatched_architecture(tmp_path):
+    model = _model(width=0.25)
+    meta, _ = _meta(model)
+    meta["width"] = 0.5  # the tensors are of width 0.25
+    save_checkpoint(tmp_path / "m.pt", model, meta)
+    with pytest.raises(CheckpointError, match=r"m\.pt: the tensors do not match.*width=0.5"):
+        load_model(tmp_path / "m.pt")
+    meta2, _ = _meta(model)
+    meta2["keypoints"].pop("3")
+    save_checkpoint(tmp_path / "k.pt", model, meta2)
+    with pytest.raises(CheckpointError, match=r"no 4 keypoints for objects \[3\]"):
+        load_model(tmp_path / "k.pt")
+
+
+def test_non_finite_weights_are_refused(tmp_path):
+    model = _model()
+    with torch.no_grad():
+        model.head.bias[0] = float("nan")
+    meta, _ = _meta(model)
+    save_checkpoint(tmp_path / "nan.pt", model, meta)
+    with pytest.raises(CheckpointError, match="head.bias holds NaN"):
+        load_model(tmp_path / "nan.pt")
+
+
+def test_bad_metadata_on_save(tmp_path):
+    model = _model()
+    with pytest.raises(ValueError, match=r"meta: missing keys \['keypoints'"):
+        save_checkpoint(tmp_path / "m.pt", model, {"objects": []})
+    meta, _ = _meta(model)
+    with pytest.raises(ValueError, match="JSON"):
+        save_checkpoint(tmp_path / "m.pt", model, dict(meta, loss=float("nan")))
+    with pytest.raises(ValueError, match=r"keypoints\[1\]: expected shape \(4, 3\)"):
+        model_metadata(model, {1: torch.zeros(5, 3), 3: torch.zeros(4, 3)}, crop_size=32)
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_default_model_path(tmp_path, monkeypatch):
+    monkeypatch.delenv("KIPODE_DEFAULT_MODEL", raising=False)
+    repo = Path(ck.__file__).resolve().parents[1]
+    assert default_model_path() == repo / "data" / "models" / "default.pt"
+    model = _model()
+    meta, _ = _meta(model)
+    path = save_checkpoint(tmp_path / "mine.pt", model, meta)
+    monkeypatch.setenv("KIPODE_DEFAULT_MODEL", str(path))
+    loaded, meta2 = load_model()
+    assert loaded.obj_ids == model.obj_ids and meta2["crop_size"] == 32
+    monkeypatch.setenv("KIPODE_DEFAULT_MODEL", str(tmp_path / "absent.pt"))
+    with pytest.raises(FileNotFoundError, match="python -m kipode train"):
+        load_model()
+
+
+def test_shipped_model_loads_when_present(monkeypatch):
+    monkeypatch.delenv("KIPODE_DEFAULT_MODEL", raising=False)
+    path = default_model_path()
+    if not path.is_file():
+        pytest.skip(f"no shipped model at {path} yet")
+    model, meta = load_model()
+    assert path.stat().st_size < 30e6
+    assert len(meta["objects"]) == len(model.obj_ids) and meta["n_keypoints"] == model.n_keypoints
+    r = meta["crop_size"]
+    out = model(torch.rand(1, 3, r, r), [model.obj_ids[0]])
+    assert out.shape == (1, model.n_keypoints, r, r)

@@ -1,0 +1,216 @@
+"""Tests of kipode.data.crops and kipode.data.augment: the crop protocol, crop intrinsics, targets."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from kipode.camera import crop_matrix, project
+from kipode.data.augment import (
+    colour_jitter,
+    gaussian_blur,
+    gaussian_noise,
+    iso_noise,
+    photometric,
+    random_gamma,
+)
+from kipode.data.crops import CropDataset, _warp, crop_box, crop_record, gaussian_heatmaps
+from kipode.data.synthetic import random_background, random_rotation
+from kipode.keypoints import farthest_point_sampling
+from kipode.objects import make_object
+from kipode.render import render
+from tests.helpers import BATCH_SHAPES
+
+K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
+MUG = make_object("mug")
+KP = farthest_point_sampling(MUG.mesh, 16, seed=0)
+
+
+def _scene(seed: int):
+    rng = np.random.default_rng(seed)
+    R = random_rotation(rng)
+    t = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(0.5, 0.9)])
+    bg = random_background(rng, 640, 480)
+    return R, t, render(MUG.mesh, R, t, K, 640, 480, background=bg, seed=seed)
+
+
+def _tight(kp2d: np.ndarray) -> np.ndarray:
+    return np.array([kp2d[:, 0].min() - 0.5, kp2d[:, 1].min() - 0.5, kp2d[:, 0].max() + 0.5, kp2d[:, 1].max() + 0.5])
+
+
+def test_crop_intrinsics_reproject_keypoints():
+    R, t, out = _scene(0)
+    for augment in (False, True):
+        c = crop_record(out.rgb, K, R, t, KP, crop_size=64, seed=1, augment=augment)
+        cam = KP.double() @ torch.from_numpy(R).T + torch.from_numpy(t)
+        assert torch.allclose(project(cam, c["K"].double()), c["keypoints_2d"].double(), atol=1e-3)
+        # ... and they equal the image projections mapped by the crop matrix (without augmentation).
+        if not augment:
+            A = crop_matrix(c["box"].double(), 64)
+            uv = project(cam, torch.from_numpy(K))
+            mapped = uv @ A[:2, :2].T + A[:2, 2]
+            assert torch.allclose(mapped, c["keypoints_2d"].double(), atol=1e-3)
+
+
+@pytest.mark.parametrize("augment", [False, True])
+def test_crop_shows_the_object_where_the_crop_intrinsics_put_it(augment):
+    # Render the object directly with the crop's intrinsics: its mask must match the cropped image's.
+    R, t, out = _scene(2)
+    full = render(MUG.mesh, R, t, K, 640, 480).mask.astype(np.uint8) * 255
+    c = crop_record(np.repeat(full[..., None], 3, axis=2), K, R, t, KP, crop_size=64, seed=3, augment=False)
+    cropped = c["image"][0].numpy() > 0.5
+    direct = render(MUG.mesh, R, t, c["K"].double().numpy(), 64, 64).mask
+    iou = (cropped & direct).sum() / (cropped | direct).sum()
+    assert iou > 0.9
+    if augment:  # the augmented crop's (rotating) K too
+        c = crop_record(np.repeat(full[..., None], 3, axis=2), K, R, t, KP, crop_size=64, seed=3, augment=True,
+                        rotation_deg=30.0)
+        # Compare only geometry: undo nothing, the photometric changes leave a binary mask near 0 / 1.
+        direct = render(MUG.mesh, R, t, c["K"].double().numpy(), 64, 64).mask
+        cropped = c["image"].mean(0).numpy() > 0.5
+        assert (cropped & direct).sum() / (cropped | direct).sum() > 0.8
+
+
+def test_protocol_box_size_shift_and_position_noise():
+    R, t, out = _scene(4)
+    cam = KP.double() @ torch.from_numpy(R).T + torch.from_numpy(t)
+    tight = _tight(project(cam, torch.from_numpy(K)).numpy())
+    side_t = max(tight[2] - tight[0], tight[3] - tight[1])
+    sides, centres = [], []
+    for s in range(60):
+        c = crop_record(out.rgb, K, R, t, KP, crop_size=32, seed=s)
+        box = c["box"].double().numpy()
+        side = box[2] - box[0]
+        assert side == pytest.approx(box[3] - box[1], rel=1e-6)  # square
+        assert 1.2 * 0.95 - 1e-6 <= side / side_t <= 1.2 * 1.05 + 1e-6
+        assert box[0] <= tight[0] + 1e-4 and box[1] <= tight[1] + 1e-4  # the tight box stays inside
+        assert box[2] >= tight[2] - 1e-4 and box[3] >= tight[3] - 1e-4
+        noise = c["t_est"].double().numpy() - t
+        assert np.abs(noise).max() <= 0.010 + 1e-6
+        sides.append(side / side_t)
+        centres.append((box[:2] + box[2:]) / 2)
+    assert max(sides) - min(sides) > 0.08  # the jitter really spans about +-5 %
+    assert np.ptp(np.array(centres), axis=0).min() > 0.1 * (1.2 - 1) * side_t  # and the shift moves it
+
+
+def test_bbox_obj_widens_the_tight_box():
+    R, t, out = _scene(5)
+    a = crop_record(out.rgb, K, R, t, KP, crop_size=32, seed=0)
+    big = [0, 0, 640, 480]  # a (fake) whole-image bbox_obj: the crop must cover it
+    b = crop_record(out.rgb, K, R, t, KP, crop_size=32, seed=0, bbox_obj=big)
+    assert (b["box"][2] - b["box"][0]) > 2 * (a["box"][2] - a["box"][0])
+
+
+def test_targets_are_normalised_gaussians_at_the_keypoints():
+    R, t, out = _scene(6)
+    c = crop_record(out.rgb, K, R, t, KP, crop_size=64, seed=0, sigma=1.5)
+    tg, kp2d = c["target"], c["keypoints_2d"]
+    assert tg.shape == (16, 64, 64) and tg.dtype == torch.float32
+    assert torch.allclose(tg.sum((-1, -2)), torch.ones(16), atol=1e-5)
+    peak = tg.flatten(1).argmax(1)
+    assert torch.equal(torch.stack([peak % 64, peak // 64], 1), kp2d.round().long())
+    # Against the formula exp(-d^2 / (2 sigma^2)) / sum, computed directly.
+    g = torch.arange(64.0)
+    d2 = (g[None, :, None] - kp2d[:, 1, None, None]) ** 2 + (g[None, None, :] - kp2d[:, 0, None, None]) ** 2
+    ref = torch.exp(-d2 / (2 * 1.5**2))
+    assert torch.allclose(tg, ref / ref.sum((-1, -2), keepdim=True), atol=1e-6)
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES)
+def test_gaussian_heatmaps_batch_shapes(batch):
+    pts = torch.full((*batch, 5, 2), 3.0)
+    h = gaussian_heatmaps(pts, 8)
+    assert h.shape == (*batch, 5, 8, 8) and h.dtype == torch.float32
+    assert torch.allclose(h.sum((-1, -2)), torch.ones(*batch, 5))
+
+
+def test_far_outside_keypoint_has_no_nan():
+    h = gaussian_heatmaps(torch.tensor([[500.0, -300.0]]), 16)
+    assert torch.isfinite(h).all() and h.sum() == pytest.approx(1.0)
+    assert int(h[0].flatten().argmax()) == 15  # the nearest corner: row 0, column 15
+
+
+def test_area_shrinking_matches_inter_area():
+    img = np.random.default_rng(0).integers(0, 256, (256, 256, 3)).astype(np.uint8)
+    A = crop_matrix(torch.tensor([-0.5, -0.5, 255.5, 255.5], dtype=torch.float64), 32).numpy()
+    ours = _warp(img, A, 32, side=256.0).astype(float)
+    ref = cv2.resize(img, (32, 32), interpolation=cv2.INTER_AREA).astype(float)
+    assert np.abs(ours - ref).max() <= 1.0
+    plain = cv2.warpAffine(img, A[:2], (32, 32), flags=cv2.INTER_LINEAR).astype(float)
+    assert np.abs(plain - ref).mean() > 10 * max(np.abs(ours - ref).mean(), 0.1)  # bilinear alone aliases
+
+
+def _records(n: int):
+    recs = []
+    for i in range(n):
+        R, t, out = _scene(10 + i)
+        recs.append(SimpleNamespace(rgb=out.rgb, K=K, R=R, t=t, obj_id=MUG.obj_id, bbox_obj=None))
+    return recs
+
+
+def test_dataset_is_deterministic_and_batches():
+    recs = _records(3)
+    ds = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=7)
+    a, b = ds[1], CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=7)[1]
+    assert all(torch.equal(a[k], b[k]) for k in a if k != "obj_id") and a["obj_id"] == MUG.obj_id
+    other = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=8)[1]
+    assert not torch.equal(a["box"], other["box"])
+    batch = torch.utils.data.default_collate([ds[i] for i in range(3)])
+    assert batch["image"].shape == (3, 3, 32, 32) and batch["target"].shape == (3, 16, 32, 32)
+    assert batch["K"].shape == (3, 3, 3) and batch["t_est"].shape == (3, 3) and batch["obj_id"].tolist() == [5] * 3
+    assert batch["image"].dtype == torch.float32 and 0 <= batch["image"].min() and batch["image"].max() <= 1
+
+
+def test_augment_changes_images_per_epoch_and_keeps_keypoints_inside():
+    recs = _records(2)
+    plain = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=0)
+    aug = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=0, augment=True)
+    e0 = aug[0]
+    assert not torch.equal(e0["image"], plain[0]["image"])
+    aug.set_epoch(1)
+    e1 = aug[0]
+    assert not torch.equal(e0["image"], e1["image"])
+    aug.set_epoch(0)
+    assert torch.equal(aug[0]["image"], e0["image"])
+    for i in range(2):
+        for epoch in range(5):
+            aug.set_epoch(epoch)
+            k = aug[i]["keypoints_2d"]
+            assert (k >= -0.5).all() and (k <= 31.5).all()
+
+
+def test_dataset_errors():
+    recs = _records(1)
+    with pytest.raises(ValueError, match="no keypoints for obj_ids"):
+        CropDataset(recs, {1: KP})
+    with pytest.raises(ValueError, match="same number"):
+        CropDataset(recs, {MUG.obj_id: KP, 1: KP[:8]})
+    with pytest.raises(TypeError, match="unexpected keywords"):
+        CropDataset(recs, {MUG.obj_id: KP}, bogus=1)
+    with pytest.raises(IndexError):
+        CropDataset(recs, {MUG.obj_id: KP})[5]
+    with pytest.raises(ValueError, match="rgb"):
+        crop_record(np.zeros((10, 10)), K, np.eye(3), [0, 0, 1], KP)
+    with pytest.raises(ValueError, match="behind the camera"):
+        crop_record(np.zeros((10, 10, 3), np.uint8), K, np.eye(3), [0, 0, -1], KP)
+    with pytest.raises(ValueError, match="tight"):
+        crop_box([5, 5, 5, 9], np.random.default_rng(0))
+
+
+def test_photometric_augmentations_stay_in_range_and_are_seeded():
+    img = np.random.default_rng(0).random((16, 16, 3)).astype(np.float32)
+    for fn in (random_gamma, gaussian_blur, gaussian_noise, iso_noise, colour_jitter, photometric):
+        a = fn(img, np.random.default_rng(1))
+        b = fn(img, np.random.default_rng(1))
+        assert a.shape == img.shape and np.array_equal(a, b), fn.__name__
+        assert not np.array_equal(a, img), fn.__name__
+    out = photometric(img, np.random.default_rng(2))
+    assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
+    grey = np.full((8, 8, 3), 0.5, np.float32)
+    assert np.allclose(random_gamma(grey, np.random.default_rng(0), 2.0, 2.0), 0.25)  # exact gamma
+    with pytest.raises(ValueError, match="img"):
+        photometric(np.zeros((4, 4)), np.random.default_rng(0))

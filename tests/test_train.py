@@ -1,0 +1,203 @@
+"""Tests of kipode.train and ``python -m kipode train``: learning, exact resuming, records, the CLI.
+
+Most tests drive :func:`kipode.train.fit` with a small fake Dataset whose items have the format of
+:class:`kipode.data.crops.CropDataset` (images of coloured blobs at the keypoints, Gaussian targets).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from kipode.__main__ import main
+from kipode.checkpoint import load_checkpoint, load_model
+from kipode.model import KeypointUNet
+from kipode.train import TrainConfig, _lr_factor, _rng_state, _set_rng_state, fit, validate
+
+R_CROP = 32
+N_KP = 4
+F_CROP = 200.0  # focal length of the fake crops, pixels
+
+
+def _gaussians(uv: torch.Tensor, r: int, sigma: float = 1.0) -> torch.Tensor:
+    g = torch.arange(r, dtype=torch.float32)
+    d2 = (g[None, :, None] - uv[:, None, None, 1]) ** 2 + (g[None, None, :] - uv[:, None, None, 0]) ** 2
+    return torch.softmax((-d2 / (2 * sigma**2)).flatten(1), -1).reshape(len(uv), r, r)  # (N, r, r)
+
+
+class FakeCrops(Dataset):
+    """Crop dicts like CropDataset's: keypoints of a random pose projected into an r x r crop.
+
+    ``fail_after`` raises after that many item reads (a simulated crash mid-run).
+    """
+
+    def __init__(self, n: int, obj_ids=(1, 2), seed: int = 0, fail_after: int | None = None):
+        g = torch.Generator().manual_seed(seed)
+        self.keypoints = {i: 0.02 * (2 * torch.rand(N_KP, 3, generator=g) - 1) for i in obj_ids}
+        self.K = torch.tensor([[F_CROP, 0, (R_CROP - 1) / 2], [0, F_CROP, (R_CROP - 1) / 2], [0, 0, 1]])
+        q = torch.randn(n, 4, generator=g)
+        q = q / q.norm(dim=1, keepdim=True)
+        w, x, y, z = q.unbind(1)
+        self.R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                              2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                              2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).view(n, 3, 3)
+        self.obj = [obj_ids[i % len(obj_ids)] for i in range(n)]
+        self.t = torch.tensor([0.0, 0.0, 0.5])
+        self.reads, self.fail_after = 0, fail_after
+
+    def __len__(self):
+        return len(self.obj)
+
+    def __getitem__(self, i):
+        self.reads += 1
+        if self.fail_after is not None and self.reads > self.fail_after:
+            raise RuntimeError("simulated interruption")
+        P = self.keypoints[self.obj[i]] @ self.R[i].T + self.t  # (N, 3)
+        uv = (P @ self.K.T)[:, :2] / P[:, 2:3]
+        target = _gaussians(uv, R_CROP)
+        colours = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 0]])
+        image = (colours.T @ (target / target.amax((-2, -1), keepdim=True)).flatten(1)).view(3, R_CROP, R_CROP)
+        return {"image": image.clamp(0, 1), "target": target, "K": self.K, "R": self.R[i], "t": self.t,
+                "t_est": self.t + 0.002, "obj_id": self.obj[i], "keypoints_2d": uv,
+                "box": torch.tensor([0.0, 0.0, 32.0, 32.0])}
+
+
+def _config(tmp_path, **kw):
+    base = dict(out=str(tmp_path / "run"), epochs=3, batch_size=4, crop_size=R_CROP, width=0.25, lr=3e-3,
+                seed=0, log_every=1, val_every=0, checkpoint_minutes=0.0, n_keypoints=N_KP)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _net(seed=0, ids=(1, 2)):
+    torch.manual_seed(seed)
+    return KeypointUNet(list(ids), N_KP, width=0.25)
+
+
+def _quiet(_line):
+    pass
+
+
+def test_fit_learns(tmp_path):
+    data = FakeCrops(8)
+    hist = fit(_net(), data, _config(tmp_path, epochs=12, batch_size=8, lr=5e-3), keypoints=data.keypoints,
+               log=_quiet)
+    losses = [r["loss"] for r in hist["train"]]
+    assert len(losses) == 12
+    # The loss starts near N log(r^2) (a flat heatmap) and must fall well below it.
+    assert losses[0] == pytest.approx(N_KP * math.log(R_CROP**2), rel=0.1)
+    assert np.mean(losses[-3:]) < 0.85 * losses[0]
+    assert all(r["images_per_s"] > 0 for r in hist["train"])
+
+
+def test_resume_after_a_crash_is_exact(tmp_path):
+    data = FakeCrops(12)
+    full = fit(_net(), data, _config(tmp_path / "a"), keypoints=data.keypoints, log=_quiet)
+    straight = _net()
+    straight.load_state_dict(load_checkpoint(tmp_path / "a" / "run" / "last.pt")["state_dict"])
+
+    crashing = FakeCrops(12, fail_after=4 * 5 + 2)  # dies while reading the 6th batch
+    with pytest.raises(RuntimeError, match="simulated interruption"):
+        fit(_net(), crashing, _config(tmp_path / "b"), keypoints=data.keypoints, log=_quiet)
+    ckpt = load_checkpoint(tmp_path / "b" / "run" / "last.pt")
+    assert ckpt["training"]["step"] == 5
+    lines = []
+    resumed_hist = fit(_net(seed=9), FakeCrops(12), _config(tmp_path / "b", resume=True),
+                       keypoints=data.keypoints, log=lines.append)
+    assert any("resumed from" in line and "at step 5" in line for line in lines)
+    resumed = _net()
+    resumed.load_state_dict(load_checkpoint(tmp_path / "b" / "run" / "last.pt")["state_dict"])
+    for (k, a), b in zip(straight.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), k
+    assert [r["loss"] for r in resumed_hist["train"]] == [r["loss"] for r in full["train"]]
+
+
+def test_records_and_exported_model(tmp_path):
+    data = FakeCrops(8)
+    cfg = _config(tmp_path, epochs=2)
+    fit(_net(), data, cfg, keypoints=data.keypoints, names={1: "one", 2: "two"}, log=_quiet)
+    out = tmp_path / "run"
+    model, meta = load_model(out / "model.pt")
+    assert meta["step"] == 4 and meta["final"] is True and meta["crop_size"] == R_CROP
+    assert [o["name"] for o in meta["objects"]] == ["one", "two"]
+    assert meta["args"]["lr"] == cfg.lr
+    assert load_checkpoint(out / "model.pt")["training"] is None  # the lean file holds no optimizer
+    hist = json.loads((out / "history.json").read_text())
+    assert [r["step"] for r in hist["train"]] == [1, 2, 3, 4]
+    png = (out / "loss_curve.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    # Resuming a finished run does nothing and says so.
+    lines = []
+    fit(_net(), data, _config(tmp_path, epochs=2, resume=True), keypoints=data.keypoints, log=lines.append)
+    assert any("nothing to do" in line for line in lines)
+
+
+def test_resume_refuses_another_architecture(tmp_path):
+    data = FakeCrops(8)
+    fit(_net(), data, _config(tmp_path, epochs=1), keypoints=data.keypoints, log=_quiet)
+    torch.manual_seed(0)
+    wider = KeypointUNet([1, 2], N_KP, width=0.5)
+    with pytest.raises(ValueError, match="width=0.25, this run has 0.5"):
+        fit(wider, data, _config(tmp_path, epochs=1, resume=True, width=0.5), keypoints=data.keypoints,
+            log=_quiet)
+
+
+def test_config_errors(tmp_path):
+    with pytest.raises(ValueError, match="crop_size: must be a multiple of 32"):
+        _config(tmp_path, crop_size=48).check()
+    with pytest.raises(ValueError, match="device"):
+        _config(tmp_path, device="tpu").check()
+    data = FakeCrops(3)
+    with pytest.raises(ValueError, match="batch_size: 4 is larger than the training set"):
+        fit(_net(), data, _config(tmp_path), keypoints=data.keypoints, log=_quiet)
+
+
+def test_lr_schedule():
+    total, warm = 1000, 50
+    f = [_lr_factor(s, total, warm) for s in range(total + 1)]
+    assert f[warm - 1] == 1.0 and all(a < b for a, b in zip(f[: warm - 1], f[1:warm]))
+    assert all(a >= b for a, b in zip(f[warm:], f[warm + 1:]))
+    assert f[-1] == pytest.approx(0.02)
+
+
+def test_rng_state_round_trip():
+    state = _rng_state()
+    a = (torch.rand(3), np.random.rand(3), random.random())  # noqa: NPY002 - the global RNG is the point
+    _set_rng_state(state)
+    b = (torch.rand(3), np.random.rand(3), random.random())  # noqa: NPY002
+    assert torch.equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+
+
+def test_validate_flat_heatmaps_give_the_uniform_score():
+    pytest.importorskip("kipode.distribution")
+    data = FakeCrops(4)
+    net = _net()
+    with torch.no_grad():
+        net.head.weight.zero_()
+        net.head.bias.zero_()  # every heatmap flat: the rotation distribution is uniform
+    res = validate(net, [data[i] for i in range(4)], data.keypoints, recursion=0, names={1: "a", 2: "b"})
+    assert set(res["objects"]) == {"a", "b"} and res["n"] == 4
+    assert res["mean_ll"] == pytest.approx(-math.log(math.pi**2), abs=1e-4)
+
+
+def test_cli_quick_run(tmp_path, capsys):
+    out = tmp_path / "quick"
+    assert main(["train", "--quick", "--out", str(out), "--seed", "3"]) == 0
+    model, meta = load_model(out / "model.pt")
+    assert meta["args"]["quick"] is True and meta["step"] == meta["args"]["max_steps"]
+    assert [o["name"] for o in meta["objects"]] == ["box", "clamp"]
+    assert f"model: {out}/model.pt" in capsys.readouterr().out
+
+
+def test_cli_errors(tmp_path, capsys):
+    assert main(["train", "--crop-size", "40", "--out", str(tmp_path)]) == 2
+    assert "crop_size: must be a multiple of 32" in capsys.readouterr().err
+    assert main([]) == 2
+    with pytest.raises(SystemExit):
+        main(["train", "--epochs", "many"])
