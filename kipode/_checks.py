@@ -55,8 +55,9 @@ def as_tensor(x, name: str, *, dtype: torch.dtype | None = None, device=None) ->
             t = torch.as_tensor(np.asarray(x))
         except (TypeError, ValueError) as err:
             raise TypeError(f"{name}: expected a tensor or array, got {type(x).__name__}") from err
-        if t.dtype == torch.float64 and not isinstance(x, np.ndarray):
+        if t.dtype == torch.float64 and dtype is None:
             # Python floats become float64 in numpy; torch's default float is float32.
+            # With an explicit dtype we convert once, below, without a lossy detour.
             t = t.to(torch.get_default_dtype())
     if dtype is not None or device is not None:
         t = t.to(dtype=dtype if dtype is not None else t.dtype, device=device)

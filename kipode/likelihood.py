@@ -49,10 +49,10 @@ from kipode._checks import (
     check_finite,
     check_shape,
     flatten_batch_dims,
-    unflatten_batch_dims,
 )
 from kipode._env import quick_mode
 from kipode.camera import check_intrinsics
+from kipode.so3 import _unflatten
 
 __all__ = [
     "MIN_LOG_PROB",
@@ -325,7 +325,7 @@ def per_keypoint_log_likelihood(log_heatmaps, keypoints, R, t, K, interpolation=
         u, v = _project_keypoints(kp, Rf[b0:b0 + chunk], tf[b0:b0 + chunk], K)
         out.append(_lookup(tables, r, u, v, interpolation))
     res = torch.cat(out) if out else torch.zeros(0, n, dtype=dtype, device=h.device)
-    return unflatten_batch_dims(res, batch)
+    return _unflatten(res, batch)
 
 
 def pose_log_likelihood(log_heatmaps, keypoints, R, t, K, approx="coupled",
@@ -525,7 +525,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         tg = translation_grid(t_est, translation_steps, translation_extent)
         out = [torch.logsumexp(pose_log_likelihood(h, kp, Rc[:, None], tg, K, tau, interpolation), -1)
                for Rc in Rf.split(max(1, (1 << 20) // (n * T * T)))]
-        return unflatten_batch_dims(torch.cat(out), batch)
+        return _unflatten(torch.cat(out), batch)
 
     tables, _ = _prepare(h, dtype)
     scalars = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], torch.tensor(1.0 / tau, dtype=dtype, device=h.device)]
@@ -552,7 +552,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
             if k < m:  # pad the last chunk: a compiled kernel keeps one static shape
                 Rc = torch.cat([Rc, Rc[:1].expand(m - k, 3, 3)])
             out[b0:b0 + k] = _run(kernel, Rc, args, h.device.type)[:k]
-    return unflatten_batch_dims(out, batch)
+    return _unflatten(out, batch)
 
 
 def _run(kernel, Rc, args, device_type):

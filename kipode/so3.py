@@ -39,13 +39,14 @@ import numpy as np
 import roma
 import torch
 
-from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims, unflatten_batch_dims
+from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims
 
 __all__ = [
     "MAX_RECURSION",
     "grid_size",
     "grid_spacing",
     "healpix_grid",
+    "grid_rotations",
     "nearest",
     "parent",
     "children",
@@ -63,6 +64,12 @@ __all__ = [
 #: The deepest recursion :func:`healpix_grid` builds (72 * 8**6 = 18.9 M rotations, 1.4 GB in float64).
 MAX_RECURSION = 6
 _BASE_TILTS = 6  # tilt bins at recursion 0; 12 pixels x 6 tilts = 72 cells
+
+
+def _unflatten(x: torch.Tensor, batch_shape) -> torch.Tensor:
+    """``(B, ...)`` back to ``(*batch_shape, ...)``; also for ``batch_shape == ()`` and 1-D ``x``
+    (``_checks.unflatten_batch_dims`` then calls ``reshape()`` without arguments)."""
+    return x.reshape(tuple(batch_shape) + tuple(x.shape[1:]))
 
 
 def _check_recursion(recursion, name: str = "recursion") -> int:
@@ -131,6 +138,14 @@ def _frames(nside: int, pix: np.ndarray) -> np.ndarray:
     return Q @ frames[base]
 
 
+def _rz(psi: np.ndarray) -> np.ndarray:
+    """Rotations ``(*, 3, 3)`` by angles ``psi (*,)`` (radians) about the z-axis."""
+    c, s = np.cos(psi), np.sin(psi)
+    Rz = np.zeros((*np.shape(psi), 3, 3))
+    Rz[..., 0, 0], Rz[..., 0, 1], Rz[..., 1, 0], Rz[..., 1, 1], Rz[..., 2, 2] = c, -s, s, c, 1.0
+    return Rz
+
+
 def _flat_index(pix: np.ndarray, tilt: np.ndarray, recursion: int) -> np.ndarray:
     """The hierarchical flat index of cell (NESTED pixel ``pix``, tilt bin ``tilt``) at ``recursion``."""
     s = recursion
@@ -140,29 +155,76 @@ def _flat_index(pix: np.ndarray, tilt: np.ndarray, recursion: int) -> np.ndarray
     return idx
 
 
-@functools.cache
 def _grid_numpy(recursion: int) -> np.ndarray:
-    """The float64 grid ``(72 * 8**s, 3, 3)``, built once per recursion (read-only)."""
+    """The float64 grid ``(72 * 8**s, 3, 3)`` (cached as tensors by :func:`healpix_grid`)."""
     s = recursion
     nside, ntilt = 2**s, _BASE_TILTS * 2**s
     npix = 12 * nside * nside
     F = _frames(nside, np.arange(npix))  # (npix, 3, 3)
-    psi = (np.arange(ntilt) + 0.5) * (2 * np.pi / ntilt)
-    Rz = np.zeros((ntilt, 3, 3))
-    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = np.cos(psi), -np.sin(psi), np.sin(psi), np.cos(psi)
-    Rz[:, 2, 2] = 1.0
+    Rz = _rz((np.arange(ntilt) + 0.5) * (2 * np.pi / ntilt))
     pix, tilt = np.meshgrid(np.arange(npix), np.arange(ntilt), indexing="ij")  # (npix, ntilt)
     order = _flat_index(pix.ravel(), tilt.ravel(), s)
     grid = np.empty((npix * ntilt, 3, 3))
     # R = F(d_p) @ Rz(psi_j), one pixel block at a time would be slower than this (npix, ntilt) einsum
     grid[order] = np.einsum("pab,jbc->pjac", F, Rz).reshape(-1, 3, 3)
-    grid.flags.writeable = False
     return grid
+
+
+def _decode_index(index: np.ndarray, recursion: int) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`_flat_index`: (NESTED pixel, tilt bin) of flat indices at ``recursion``."""
+    s = recursion
+    top = index >> (3 * s)
+    pix, tilt = top // _BASE_TILTS, top % _BASE_TILTS
+    for k in range(s - 1, -1, -1):
+        digit = (index >> (3 * k)) & 7
+        pix = 4 * pix + (digit & 3)
+        tilt = 2 * tilt + (digit >> 2)
+    return pix, tilt
+
+
+def _cell_rotations(recursion: int, index: np.ndarray) -> np.ndarray:
+    """Float64 grid rotations ``(*, 3, 3)`` of flat indices ``index`` at ``recursion``, computed directly."""
+    s = recursion
+    nside, ntilt = 2**s, _BASE_TILTS * 2**s
+    pix, tilt = _decode_index(index, s)
+    return _frames(nside, pix) @ _rz((tilt + 0.5) * (2 * np.pi / ntilt))
+
+
+def grid_rotations(recursion: int, index, *, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """The rotations of chosen cells of the grid at ``recursion``, without building the whole grid.
+
+    ``grid_rotations(s, i)`` equals ``healpix_grid(s)[i]``; coarse-to-fine refinement uses it to
+    reach deep levels (recursion 5 and more) for a few cells only.
+
+    Args:
+        recursion: the grid's recursion.
+        index: integer tensor of flat cell indices ``(*,)`` in ``0 .. 72 * 8**s - 1``.
+        dtype: float dtype of the result (default: torch's default dtype).
+
+    Returns:
+        Rotations ``(*, 3, 3)`` on the device of ``index``.
+
+    Example:
+        >>> i = torch.tensor([3, 4000])
+        >>> bool(torch.allclose(grid_rotations(2, i), healpix_grid(2)[i]))
+        True
+    """
+    s = _check_recursion(recursion)
+    index = as_tensor(index, "index")
+    if index.is_floating_point() or index.dtype == torch.bool:
+        raise TypeError(f"index: must be an integer tensor, got {index.dtype}")
+    M = 72 * 8**s
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= M):
+        raise ValueError(f"index: cells of recursion {s} are 0 .. {M - 1}, got {int(index.min())} .. "
+                         f"{int(index.max())}")
+    dtype = torch.get_default_dtype() if dtype is None else dtype
+    R = _cell_rotations(s, index.detach().cpu().to(torch.int64).numpy())
+    return torch.from_numpy(R).to(dtype=dtype, device=index.device)
 
 
 @functools.lru_cache(maxsize=16)
 def _grid_tensor(recursion: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    return torch.from_numpy(_grid_numpy(recursion).copy()).to(dtype=dtype, device=device)
+    return torch.from_numpy(_grid_numpy(recursion)).to(dtype=dtype, device=device)
 
 
 def healpix_grid(recursion: int, *, dtype: torch.dtype | None = None, device=None) -> torch.Tensor:
@@ -320,7 +382,7 @@ def nearest(grid_or_recursion, R) -> torch.Tensor:
         idx = torch.from_numpy(idx).to(R.device)
     else:
         idx = _nearest_brute(grid.to(R.device), flat)
-    return unflatten_batch_dims(idx, batch)
+    return _unflatten(idx, batch)
 
 
 # --------------------------------------------------------------------------- distances, sampling

@@ -462,6 +462,9 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
         except ImportError as err:
             log(f"validation skipped: {err}")
             return
+        except Exception as err:  # noqa: BLE001 - a failing metric must not end a long training run
+            log(f"validation failed at step {step} ({type(err).__name__}: {err}); training goes on")
+            return
         history["val"].append({"step": step, "epoch": epoch + step_in_epoch / steps_per_epoch,
                                "mean_ll": res["mean_ll"], "objects": res["objects"]})
         history["infer_images_per_s"] = res["infer_images_per_s"]

@@ -87,6 +87,8 @@ WIDGET_ERROR_RE = re.compile(
     r"|model not found|Error displaying widget|Wrong widget protocol|Class \S+ not found",
     re.IGNORECASE,
 )
+# Browser errors that say nothing about the page's health (Chromium's layout-loop notice).
+BENIGN_RE = re.compile(r"ResizeObserver loop")
 # A cell's stderr output that is an exception (IPython's header line or a bare "XxxError: ...").
 CELL_ERROR_RE = re.compile(
     r"Traceback \(most recent call last\)|^\s*([\w.]*(Error|Exception)|KeyboardInterrupt)\b", re.M
@@ -226,6 +228,7 @@ class LabServer:
         self.port = free_port()
         self.log_path = self.workdir / "lab.log"
         self.proc: subprocess.Popen | None = None
+        self._t0 = float("nan")
         self.startup_s = float("nan")
 
     def url(self, path: str = "") -> str:
@@ -260,8 +263,8 @@ class LabServer:
             path.write_text(json.dumps({"disabledExtensions": {e: True for e in self.disabled_extensions}}))
         return env
 
-    def start(self) -> LabServer:
-        """Start the server and wait until its REST API answers."""
+    def start(self, wait: bool = True) -> LabServer:
+        """Start the server and (unless ``wait=False``: then call ``wait()``) wait until it answers."""
         self.workdir.mkdir(parents=True, exist_ok=True)
         cmd = [
             sys.executable, "-m", "jupyter", "lab", "--no-browser", f"--port={self.port}",
@@ -271,21 +274,26 @@ class LabServer:
         ]
         if os.geteuid() == 0:
             cmd.append("--allow-root")  # JupyterLab refuses to run as root without it (CI, here).
-        t0 = time.monotonic()
+        self._t0 = time.monotonic()
         with self.log_path.open("w") as log:
             # Its own process group, so stop() can end the server together with its kernels.
             self.proc = subprocess.Popen(
                 cmd, stdout=log, stderr=subprocess.STDOUT, env=self._environment(),
                 cwd=self.root, start_new_session=True,
             )
-        deadline = t0 + self.startup_timeout
+        return self.wait() if wait else self
+
+    def wait(self) -> LabServer:
+        """Wait until the started server's REST API answers (``startup_timeout`` from its start)."""
+        assert self.proc is not None, "call start() first"
+        deadline = self._t0 + self.startup_timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"JupyterLab exited with code {self.proc.returncode}:\n{self.log()}")
             try:
                 with urllib.request.urlopen(self.url("api/status"), timeout=2) as resp:
                     if resp.status == 200:
-                        self.startup_s = time.monotonic() - t0
+                        self.startup_s = round(time.monotonic() - self._t0, 1)
                         return self
             except (urllib.error.URLError, ConnectionError, TimeoutError):
                 pass
@@ -293,11 +301,16 @@ class LabServer:
         self.stop()
         raise RuntimeError(f"JupyterLab did not answer within {self.startup_timeout:.0f} s:\n{self.log()}")
 
-    def stop(self) -> None:
-        """Stop the server (SIGTERM: it shuts its kernels down), killing its group if it hangs."""
+    def stop(self, wait: bool = True) -> None:
+        """Stop the server (SIGTERM: it shuts its kernels down), killing its group if it hangs.
+
+        ``wait=False`` only sends the signal (to stop several servers at once); call again to wait.
+        """
         if self.proc is None or self.proc.poll() is not None:
             return
         self.proc.terminate()
+        if not wait:
+            return
         try:
             self.proc.wait(timeout=15)
         except subprocess.TimeoutExpired:
@@ -478,14 +491,25 @@ class NotebookPage:
                 explorer.first.wait_for(state="visible", timeout=10_000)
                 self.timings["explorer_s"] = round(time.monotonic() - t0, 1)
                 return explorer.first
-            texts = self.output_texts()
-            reprs = [t for t in texts if WIDGET_REPR_RE.search(t)]
-            if reprs:
+            outputs = self.page.locator(".jp-Notebook .jp-OutputArea-output")
+            texts = outputs.all_inner_texts()
+            reprs = [i for i, t in enumerate(texts) if WIDGET_REPR_RE.search(t)]
+            broken = [i for i, t in enumerate(texts) if t.strip().startswith("Error displaying widget")]
+            if reprs or broken or self.widget_errors():
+                shown = outputs.nth((reprs or broken or [len(texts) - 1])[0])
+                if texts:
+                    shown.scroll_into_view_if_needed()
                 self.screenshot("failed-no-widgets")
+            if reprs:
                 raise AssertionError(
                     "the explorer did not render: the output shows the widget's plain-text repr "
-                    f"({reprs[0][:200]!r}), so the widget extension {WIDGET_MANAGER} did not load. "
+                    f"({texts[reprs[0]][:200]!r}), so the widget extension {WIDGET_MANAGER} did not load. "
                     + self.extension_report()
+                )
+            if broken or self.widget_errors():
+                raise AssertionError(
+                    f"the explorer did not render: {[texts[i][:200] for i in broken]!r}; browser console: "
+                    + "; ".join(map(str, self.widget_errors())) + ". " + self.extension_report()
                 )
             self.page.wait_for_timeout(250)
         self.screenshot("failed-no-explorer")
@@ -588,7 +612,8 @@ class NotebookPage:
         """Browser messages that show a widget (or the page) failing."""
         return [
             m for m in self.messages
-            if m.kind in ("error", "pageerror") or WIDGET_ERROR_RE.search(m.text)
+            if (m.kind in ("error", "pageerror") or WIDGET_ERROR_RE.search(m.text))
+            and not BENIGN_RE.search(m.text)
         ]
 
     def messages_text(self, limit: int = 20) -> str:

@@ -9,6 +9,7 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+import trimesh
 
 from kipode.data.bop import BopDataset
 from kipode.data.synthetic import _make_image, bbox_of_mask, write_dataset
@@ -269,3 +270,25 @@ def test_reads_a_tless_like_layout(tmp_path):
     assert list(r.bbox_obj) == [300, 200, 60, 90] and r.visib_fract == 0.75
     assert ds.models_info[1]["diameter"] == 63.5
     assert ds.models.path(1).name == "obj_000001.ply"
+
+
+def test_write_ply_keeps_vertex_and_face_colours(tmp_path):
+    from kipode.data.bop_io import write_ply
+    from kipode.objects import load_mesh
+
+    mesh = trimesh.creation.box(extents=(0.02, 0.03, 0.04))
+    rng = np.random.default_rng(0)
+    colours = rng.integers(0, 256, (8, 4), dtype=np.uint8)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh=mesh, vertex_colors=colours)
+    write_ply(tmp_path / "v.ply", mesh)
+    back = load_mesh(tmp_path / "v.ply", units="mm")
+    assert np.allclose(back.vertices, mesh.vertices, atol=1e-6)
+    assert (np.asarray(back.visual.vertex_colors)[:, :3] == colours[:, :3]).all()
+    # Face colours: each vertex gets one copy per colour of its faces, so every face keeps its colour.
+    clamp = make_object("clamp").mesh
+    write_ply(tmp_path / "f.ply", clamp)
+    back = load_mesh(tmp_path / "f.ply", units="mm")
+    vc = np.asarray(back.visual.vertex_colors)[:, :3][np.asarray(back.faces)]  # (F, 3, 3)
+    assert (vc == vc[:, :1]).all()  # one colour per face
+    want = np.asarray(clamp.visual.face_colors)[:, :3]
+    assert (vc[:, 0] == want).all() and np.allclose(back.triangles, clamp.triangles, atol=1e-6)

@@ -23,6 +23,7 @@ import json
 import os
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -81,7 +82,7 @@ def mollweide(rx, ry):
     return rgb
 
 
-sliders = [W.FloatSlider(value=0.0, min=-3.14, max=3.14, step=0.01, description=n) for n in ("rx", "ry", "rz")]
+sliders = [W.FloatSlider(min=-3.14, max=3.14, step=0.01, description=n) for n in ("rx", "ry", "rz")]
 for s in sliders:
     s.add_class("kipode-" + s.description)
 approx = W.ToggleButtons(options=["coupled", "independent", "tau"])
@@ -176,29 +177,58 @@ def browser():
 
 
 @pytest.fixture(scope="module")
-def lab(tmp_path_factory):
-    """One JupyterLab server for the module, over a tmp root holding copies of the notebooks."""
+def servers(tmp_path_factory):
+    """Two JupyterLab servers, started together: ``main`` over copies of the notebooks, and
+    ``no_widgets`` (the fake explorer only) with the widget extension switched off."""
+    for old in [*SHOTS.glob("*.png"), *SHOTS.glob("*-result.json")]:
+        old.unlink()  # this module's screenshots from an earlier run
     tmp = tmp_path_factory.mktemp("lab")
+    plain = tmp / "no-widgets-root"
+    plain.mkdir()
+    write_fake_notebook(plain / "fake_explorer_ok.ipynb")
     disabled = [WIDGET_MANAGER] if DISABLE_WIDGETS else []
-    with LabServer(serve_root(tmp / "root"), tmp / "jupyter", disabled_extensions=disabled) as server:
-        yield server
+    main = LabServer(serve_root(tmp / "root"), tmp / "jupyter", disabled_extensions=disabled)
+    no_widgets = LabServer(plain, tmp / "jupyter-no-widgets", disabled_extensions=[WIDGET_MANAGER])
+    try:
+        for server in (main, no_widgets):
+            server.start(wait=False)
+        for server in (main, no_widgets):
+            server.wait()
+        yield SimpleNamespace(main=main, no_widgets=no_widgets)
+    finally:
+        for server in (main, no_widgets):
+            server.stop(wait=False)
+        for server in (main, no_widgets):
+            server.stop()
+
+
+@pytest.fixture(scope="module")
+def lab(servers):
+    return servers.main
+
+
+@pytest.fixture(scope="module")
+def context(browser):
+    """One browser context for the module, so JupyterLab's scripts load from its cache."""
+    context = browser.new_context(viewport={"width": 1280, "height": 1000})
+    yield context
+    context.close()
 
 
 @pytest.fixture
-def open_notebook(browser):
+def open_notebook(context):
     """Open a notebook of a server in a new tab: ``open_notebook(server, path, label)``."""
-    contexts = []
+    pages = []
 
     def _open(server: LabServer, path: str, label: str) -> NotebookPage:
-        context = browser.new_context(viewport={"width": 1280, "height": 1000})
-        contexts.append(context)
-        nb = NotebookPage(context.new_page(), server, SHOTS, label)
+        pages.append(context.new_page())
+        nb = NotebookPage(pages[-1], server, SHOTS, label)
         nb.open(path)
         return nb
 
     yield _open
-    for context in contexts:
-        context.close()
+    for page in pages:
+        page.close()
 
 
 def _record(label: str, result: dict, t0: float) -> None:
@@ -235,16 +265,16 @@ def test_harness_on_fake_explorer(lab, open_notebook):
     ("fail", "shown"), [("caught", "error area"), ("uncaught", "Log Console")]
 )
 def test_harness_fails_when_callback_raises(lab, open_notebook, fail, shown):
+    t0 = time.monotonic()
     nb = open_notebook(lab, f"fake_explorer_{fail}.ipynb", f"fake-raises-{fail}")
-    with pytest.raises(AssertionError, match=f"(?s)after dragging kipode-rx.*{shown}.*fails on purpose"):
+    with pytest.raises(AssertionError, match=f"(?s)after dragging kipode-rx.*{shown}.*fails on purpose") as exc:
         check_explorer(nb)
+    _record(f"fake-raises-{fail}", {"failure": str(exc.value), "timings": nb.timings}, t0)
 
 
-def test_harness_fails_without_widget_extension(tmp_path, open_notebook):
-    root = tmp_path / "root"
-    root.mkdir()
-    write_fake_notebook(root / "fake_explorer_ok.ipynb")
-    with LabServer(root, tmp_path / "jupyter", disabled_extensions=[WIDGET_MANAGER]) as server:
-        nb = open_notebook(server, "fake_explorer_ok.ipynb", "fake-no-widgets")
-        with pytest.raises(AssertionError, match="plain-text repr.*did not load"):
-            check_explorer(nb)
+def test_harness_fails_without_widget_extension(servers, open_notebook):
+    t0 = time.monotonic()
+    nb = open_notebook(servers.no_widgets, "fake_explorer_ok.ipynb", "fake-no-widgets")
+    with pytest.raises(AssertionError, match="plain-text repr.*did not load") as exc:
+        check_explorer(nb)
+    _record("fake-no-widgets", {"failure": str(exc.value), "timings": nb.timings}, t0)

@@ -61,3 +61,10 @@ def test_quick_mode(monkeypatch, env, want):
     for k, v in env.items():
         monkeypatch.setenv(k, v)
     assert quick_mode() is want
+
+
+def test_as_tensor_explicit_dtype_keeps_python_float_precision():
+    import math
+
+    x = as_tensor(math.pi / 2, "x", dtype=torch.float64)
+    assert x.dtype == torch.float64 and float(x) == math.pi / 2

@@ -39,7 +39,8 @@ def _scene(seed: int):
 
 
 def _tight(kp2d: np.ndarray) -> np.ndarray:
-    return np.array([kp2d[:, 0].min() - 0.5, kp2d[:, 1].min() - 0.5, kp2d[:, 0].max() + 0.5, kp2d[:, 1].max() + 0.5])
+    lo, hi = kp2d.min(0) - 0.5, kp2d.max(0) + 0.5
+    return np.array([lo[0], lo[1], hi[0], hi[1]])
 
 
 def test_crop_intrinsics_reproject_keypoints():
@@ -58,21 +59,16 @@ def test_crop_intrinsics_reproject_keypoints():
 
 @pytest.mark.parametrize("augment", [False, True])
 def test_crop_shows_the_object_where_the_crop_intrinsics_put_it(augment):
-    # Render the object directly with the crop's intrinsics: its mask must match the cropped image's.
-    R, t, out = _scene(2)
+    # Crop an image of the object's mask, and render the object directly with the crop's
+    # intrinsics: the two masks must agree (with augmentation: a rotating crop and its K).
+    R, t, _ = _scene(2)
     full = render(MUG.mesh, R, t, K, 640, 480).mask.astype(np.uint8) * 255
-    c = crop_record(np.repeat(full[..., None], 3, axis=2), K, R, t, KP, crop_size=64, seed=3, augment=False)
-    cropped = c["image"][0].numpy() > 0.5
+    image = np.repeat(full[..., None], 3, axis=2)
+    c = crop_record(image, K, R, t, KP, crop_size=64, seed=3, augment=augment, rotation_deg=30.0)
+    cropped = c["image"].mean(0).numpy() > 0.5  # photometric changes keep a binary image near 0 / 1
     direct = render(MUG.mesh, R, t, c["K"].double().numpy(), 64, 64).mask
     iou = (cropped & direct).sum() / (cropped | direct).sum()
-    assert iou > 0.9
-    if augment:  # the augmented crop's (rotating) K too
-        c = crop_record(np.repeat(full[..., None], 3, axis=2), K, R, t, KP, crop_size=64, seed=3, augment=True,
-                        rotation_deg=30.0)
-        # Compare only geometry: undo nothing, the photometric changes leave a binary mask near 0 / 1.
-        direct = render(MUG.mesh, R, t, c["K"].double().numpy(), 64, 64).mask
-        cropped = c["image"].mean(0).numpy() > 0.5
-        assert (cropped & direct).sum() / (cropped | direct).sum() > 0.8
+    assert iou > (0.9 if not augment else 0.8)
 
 
 def test_protocol_box_size_shift_and_position_noise():
@@ -161,7 +157,8 @@ def test_dataset_is_deterministic_and_batches():
     assert not torch.equal(a["box"], other["box"])
     batch = torch.utils.data.default_collate([ds[i] for i in range(3)])
     assert batch["image"].shape == (3, 3, 32, 32) and batch["target"].shape == (3, 16, 32, 32)
-    assert batch["K"].shape == (3, 3, 3) and batch["t_est"].shape == (3, 3) and batch["obj_id"].tolist() == [5] * 3
+    assert batch["K"].shape == (3, 3, 3) and batch["t_est"].shape == (3, 3)
+    assert batch["obj_id"].tolist() == [MUG.obj_id] * 3
     assert batch["image"].dtype == torch.float32 and 0 <= batch["image"].min() and batch["image"].max() <= 1
 
 

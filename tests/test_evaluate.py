@@ -110,3 +110,184 @@ def test_oracle_heatmaps_reject_bad_input():
         oracle_log_heatmaps(torch.zeros(4, 2), size=8, sigma=0.0)
     with pytest.raises(ValueError, match="finite"):
         oracle_log_heatmaps(torch.full((4, 2), float("nan")), size=8)
+
+
+# ----------------------------------------------------------------------------- known distributions
+
+from kipode.distribution import RotationDistribution  # noqa: E402
+from kipode.so3 import geodesic_distance, healpix_grid, random_rotations  # noqa: E402
+
+
+def _concentrated(recursion: int, centre: torch.Tensor, kappa: float) -> RotationDistribution:
+    """A von-Mises-Fisher-like density exp(kappa cos(angle to centre)) on the grid."""
+    grid = healpix_grid(recursion, dtype=torch.float64)
+    cos = ((grid * centre).sum((-1, -2)) - 1) / 2
+    return RotationDistribution.from_log_density(recursion, kappa * cos)
+
+
+def test_uniform_distribution_scores_uniform_and_is_calibrated():
+    u = RotationDistribution.uniform(2, dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    R = random_rotations(4000, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(u.log_likelihood(R), torch.full((4000,), uniform_ll(), dtype=torch.float64))
+    lo, hi = credible_mass_bounds(u, R)
+    # every cell ties: the credible mass could be anything in [0, 1]
+    torch.testing.assert_close(lo, torch.zeros_like(lo))
+    torch.testing.assert_close(hi, torch.ones_like(hi))
+    c = randomized_credible_mass(u, R, generator=g)
+    for a, f in coverage(c).items():
+        assert abs(f - a) < 0.03, (a, f)
+
+
+def test_point_mass_reaches_the_upper_bound():
+    s, j = 2, 1234
+    ld = torch.full((grid_size(s),), -math.inf, dtype=torch.float64)
+    ld[j] = 0.0
+    d = RotationDistribution.from_log_density(s, ld)
+    R = d.grid[j]
+    assert math.isclose(float(d.log_likelihood(R)), upper_bound(s), rel_tol=1e-12)
+    assert float(symmetric_mass(d, R, torch.eye(3)[None])) == pytest.approx(1.0)
+    lo, hi = credible_mass_bounds(d, R)
+    assert (float(lo), float(hi)) == pytest.approx((0.0, 1.0))
+    # any other cell: every bit of mass is more probable than it
+    lo, hi = credible_mass_bounds(d, d.grid[0])
+    assert (float(lo), float(hi)) == pytest.approx((1.0, 1.0))
+
+
+def test_credible_mass_of_a_concentrated_density():
+    centre = random_rotations(1, generator=torch.Generator().manual_seed(2), dtype=torch.float64)[0]
+    d = _concentrated(2, centre, kappa=30.0)
+    lo, hi = credible_mass_bounds(d, d.mode())
+    assert float(lo) == 0.0 and float(hi) < 0.02  # the mode: nothing is more probable
+    far = centre @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))  # 180 deg away
+    assert float(credible_mass_bounds(d, far)[0]) > 0.99
+    # agreement with a second way: density falls with the angle to the centre, so the mass more
+    # probable than a rotation is the mass of the cells closer to the centre than its cell
+    g = torch.Generator().manual_seed(3)
+    R = random_rotations(50, generator=g, dtype=torch.float64)
+    ang = geodesic_distance(d.grid, centre)  # (M,)
+    cell = d.nearest(R)
+    closer = (ang[None, :] < ang[cell][:, None] - 1e-9).to(torch.float64) @ d.mass
+    lo, hi = credible_mass_bounds(d, R)
+    torch.testing.assert_close(lo, closer, atol=1e-9, rtol=0)
+    # the inclusive bound is the distribution's own credible_mass
+    torch.testing.assert_close(hi, d.credible_mass(R).to(torch.float64), atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("kappa", [3.0, 40.0])
+def test_coverage_of_samples_from_the_distribution_itself_matches_the_levels(kappa):
+    centre = torch.eye(3, dtype=torch.float64)
+    d = _concentrated(2, centre, kappa)
+    g = torch.Generator().manual_seed(4)
+    R = d.sample(3000, generator=g)
+    c = randomized_credible_mass(d, R, generator=g)
+    for a, f in coverage(c, (0.1, 0.5, 0.9, 0.95)).items():
+        assert abs(f - a) < 0.03, (a, f)  # binomial sd at n = 3000: <= 0.009
+    # the same truths under an overconfident distribution (sharper than the truth) are covered less
+    sharp = _concentrated(2, centre, 4 * kappa)
+    c_sharp = randomized_credible_mass(sharp, R, generator=g)
+    assert coverage(c_sharp)[0.5] < 0.4
+
+
+def test_symmetric_mass_collects_every_equivalent():
+    Rz180 = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+    S = torch.stack([torch.eye(3, dtype=torch.float64), Rz180])
+    R0 = random_rotations(1, generator=torch.Generator().manual_seed(5), dtype=torch.float64)[0]
+    grid = healpix_grid(2, dtype=torch.float64)
+    bump = lambda c: torch.exp(40.0 * (((grid * c).sum((-1, -2)) - 1) / 2 - 1))  # noqa: E731
+    d = RotationDistribution.from_log_density(2, torch.log(bump(R0) + bump(R0 @ Rz180)))
+    plain = float(symmetric_mass(d, R0, S[:1]))
+    both = float(symmetric_mass(d, R0, S))
+    assert both == pytest.approx(2 * plain, rel=0.05)
+    # batch shapes
+    Rb = R0.expand(2, 3, 3, 3)
+    assert symmetric_mass(d, Rb, S).shape == (2, 3)
+    with pytest.raises(ShapeError, match="symmetries"):
+        symmetric_mass(d, R0, torch.eye(3))
+
+
+# ----------------------------------------------------------------------------- the protocol
+
+R_CROP = 48
+K_CROP = torch.tensor([[300.0, 0.0, 23.5], [0.0, 300.0, 23.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _oracle_cases(n_per_object=3, sigma=1.5, seed=0):
+    """Cases with oracle heatmaps around the true keypoints of random poses (no rendering)."""
+    from kipode.camera import project, transform_points
+
+    g = torch.Generator().manual_seed(seed)
+    cases = []
+    for name in ("a", "b"):
+        kp = (torch.rand(8, 3, generator=g, dtype=torch.float64) - 0.5) * 0.08
+        for R in random_rotations(n_per_object, generator=g, dtype=torch.float64):
+            t = torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+            kp2d = project(transform_points(R, t, kp), K_CROP)
+            h = oracle_log_heatmaps(kp2d, R_CROP, sigma).float()
+            sym = torch.stack([torch.eye(3), torch.diag(torch.tensor([-1.0, -1.0, 1.0]))]).double()
+            cases.append(EvalCase(name, h, kp, K_CROP, t + 0.002, R, t, sym if name == "b" else None))
+    return cases
+
+
+def test_evaluate_cases_json_schema_and_values():
+    cases = _oracle_cases()
+    res = evaluate_cases(cases, recursion=1, progress=False)
+    js = res.to_json()
+    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
+    assert js["recursion"] == 1 and js["uniform_ll"] == uniform_ll() and js["upper_bound"] == upper_bound(1)
+    assert set(js["objects"]) == {"a", "b"}
+    for o in js["objects"].values():
+        assert set(o) == {"mean_ll", "n", "spread_deg", "coverage"}
+        assert set(o["coverage"]) == {"0.5", "0.9", "0.95"} and o["n"] == 3
+        assert all(0.0 <= v <= 1.0 for v in o["coverage"].values())
+    json.loads(json.dumps(js))  # plain JSON
+    # the dataset score is the mean of the objects' scores, each between uniform-ish and the bound
+    assert js["mean_ll"] == pytest.approx((js["objects"]["a"]["mean_ll"] + js["objects"]["b"]["mean_ll"]) / 2)
+    assert uniform_ll() < js["mean_ll"] <= upper_bound(1)
+    # recomputed directly from the distribution
+    from kipode.distribution import rotation_distribution
+
+    c0 = cases[0]
+    d = rotation_distribution(c0.log_heatmaps, c0.keypoints, c0.K, c0.t_est, recursion=1)
+    assert res.objects["a"].log_likelihoods[0] == pytest.approx(float(d.log_likelihood(c0.R)))
+    assert res.objects["b"].symmetric_masses and not res.objects["a"].symmetric_masses
+    assert all(s >= t - 1e-9 for s, t in zip(res.objects["b"].symmetric_masses, res.objects["b"].true_masses))
+    table = res.table()
+    assert "upper bound" in table and "uniform" in table and "\na " in table
+
+
+def test_uniform_heatmaps_evaluate_to_the_uniform_score():
+    cases = _oracle_cases(2)
+    for c in cases:
+        c.log_heatmaps = torch.full_like(c.log_heatmaps, -math.log(R_CROP * R_CROP))
+    res = evaluate_cases(cases, recursion=1, progress=False)
+    assert res.mean_ll == pytest.approx(uniform_ll(), abs=1e-5)
+    for o in res.objects.values():
+        assert o.spread_deg == pytest.approx(math.degrees(math.pi / 2 + 2 / math.pi), abs=3.0)
+
+
+def test_coupled_is_more_conservative_than_independent():
+    from kipode.evaluate import calibration_by_method
+
+    cases = _oracle_cases(4, sigma=2.5, seed=1)
+    for c in cases:  # the heatmaps of a slightly wrong pose: the truth is a few pixels off
+        c.log_heatmaps = torch.roll(c.log_heatmaps, shifts=(2, -2), dims=(-2, -1))
+    cov = calibration_by_method(cases, ("coupled", 4.0, "independent"), recursion=1, progress=False)
+    assert list(cov) == ["coupled", "tau=4", "independent"]
+    for a in (0.5, 0.9, 0.95):
+        assert cov["coupled"][a] >= cov["tau=4"][a] >= cov["independent"][a]
+    assert cov["coupled"][0.9] > cov["independent"][0.9]
+
+
+def test_recursion_sweep_dense_and_refined():
+    from kipode.evaluate import recursion_sweep
+
+    cases = _oracle_cases(2)
+    sw = recursion_sweep(cases, (1, 2), dense_max=1, progress=False)
+    assert sw.recursions == [1, 2] and sw.upper_bound == [upper_bound(1), upper_bound(2)]
+    dense1 = evaluate_cases(cases, recursion=1, true_position=True, progress=False).mean_ll
+    assert sw.mean_ll[0] == pytest.approx(dense1)
+    dense2 = evaluate_cases(cases, recursion=2, true_position=True, progress=False).mean_ll
+    assert abs(sw.mean_ll[1] - dense2) < 0.3  # coarse-to-fine close to dense
+    assert all(m <= b for m, b in zip(sw.mean_ll, sw.upper_bound))
+    assert set(sw.per_object) == {"a", "b"}

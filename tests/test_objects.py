@@ -131,8 +131,9 @@ def test_box_has_a_texture_atlas():
     assert mesh.visual.kind == "texture"
     assert mesh.visual.uv.shape == (len(mesh.vertices), 2)
     assert mesh.visual.uv.min() >= 0 and mesh.visual.uv.max() <= 1
-    img = np.asarray(mesh.visual.material.image)
-    assert img.ndim == 3 and len(np.unique(img.reshape(-1, 3), axis=0)) > 20  # printed, not plain
+    img = np.asarray(mesh.visual.material.image).astype(np.int64)
+    packed = (img[..., 0] << 16) | (img[..., 1] << 8) | img[..., 2]
+    assert len(np.unique(packed)) > 20  # printed, not plain
 
 
 @pytest.mark.parametrize("units,scale", [("auto", 1e-3), ("mm", 1e-3), ("m", 1.0)])

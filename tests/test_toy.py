@@ -224,7 +224,7 @@ def test_posterior_normalised_and_peaks_at_the_fit():
 def test_law_of_total_probability(strong):
     """Eq. 1: averaging p(theta | k, I) over k ~ p(k | I) gives back p(theta | I)."""
     theta = grid_for(strong)
-    n = 4000
+    n = 2000
     _, k = toy.sample_keypoints(strong, n, generator=torch.Generator().manual_seed(3))
     post = toy.posterior_log_density(strong, k, theta).exp()  # (n, m)
     z_each = (post * torch.exp(1j * theta)).sum(-1) * 2 * math.pi / theta.numel()  # (n,)

@@ -44,9 +44,10 @@ class FakeCrops(Dataset):
         q = torch.randn(n, 4, generator=g)
         q = q / q.norm(dim=1, keepdim=True)
         w, x, y, z = q.unbind(1)
-        self.R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                              2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                              2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).view(n, 3, 3)
+        rows = [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]
+        self.R = torch.stack(rows, 1).view(n, 3, 3)  # unit quaternions to rotation matrices
         self.obj = [obj_ids[i % len(obj_ids)] for i in range(n)]
         self.t = torch.tensor([0.0, 0.0, 0.5])
         self.reads, self.fail_after = 0, fail_after
@@ -62,7 +63,8 @@ class FakeCrops(Dataset):
         uv = (P @ self.K.T)[:, :2] / P[:, 2:3]
         target = _gaussians(uv, R_CROP)
         colours = torch.tensor([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [1.0, 1.0, 0]])
-        image = (colours.T @ (target / target.amax((-2, -1), keepdim=True)).flatten(1)).view(3, R_CROP, R_CROP)
+        peaks = (target / target.amax((-2, -1), keepdim=True)).flatten(1)  # (N, r*r), 1 at each keypoint
+        image = (colours.T @ peaks).view(3, R_CROP, R_CROP)
         return {"image": image.clamp(0, 1), "target": target, "K": self.K, "R": self.R[i], "t": self.t,
                 "t_est": self.t + 0.002, "obj_id": self.obj[i], "keypoints_2d": uv,
                 "box": torch.tensor([0.0, 0.0, 32.0, 32.0])}

@@ -356,7 +356,7 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
     size = _dir_bytes(root / split)
     info = {"root": str(root), "split": split, "n_images": int(n_images), "n_written": n_written,
             "n_instances": n_instances, "bytes": size, "seconds": seconds,
-            "images_per_second": n_written / seconds if seconds > 0 else float("nan")}
+            "images_per_second": n_written / max(seconds, 1e-9)}
     if progress:
         print(f"{root / split}: {n_images} images ({n_written} new), {n_instances} object instances, "
               f"{size / 1e6:.1f} MB, {seconds:.1f} s ({info['images_per_second']:.2f} images/s)")
