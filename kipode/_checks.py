@@ -125,5 +125,12 @@ def flatten_batch_dims(x: torch.Tensor, end_dim: int) -> tuple[torch.Tensor, tor
 
 
 def unflatten_batch_dims(x: torch.Tensor, batch_shape: torch.Size) -> torch.Tensor:
-    """Undo :func:`flatten_batch_dims`: ``(B, ...)`` back to ``(*batch_shape, ...)``."""
-    return x.reshape(*batch_shape, *x.shape[1:])
+    """Undo :func:`flatten_batch_dims`: ``(B, ...)`` back to ``(*batch_shape, ...)``.
+
+    Also right for an empty batch shape and a 1-D ``x`` (a batch of scalars).
+
+    Example:
+        >>> unflatten_batch_dims(torch.zeros(1), torch.Size()).shape
+        torch.Size([])
+    """
+    return x.reshape(tuple(batch_shape) + tuple(x.shape[1:]))

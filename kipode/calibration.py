@@ -31,7 +31,7 @@ from collections.abc import Sequence
 
 import torch
 
-from kipode._checks import as_tensor, check_finite
+from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims
 
 __all__ = [
     "DEFAULT_LEVELS",
@@ -124,25 +124,20 @@ def credible_mass_bounds(dist, R) -> tuple[torch.Tensor, torch.Tensor]:
         (0.0, 1.0)
     """
     R = as_tensor(R, "R")
-    from kipode._checks import check_shape, flatten_batch_dims, unflatten_batch_dims
-
     check_shape(R, ("*", 3, 3), "R")
     Rf, batch = flatten_batch_dims(R, end_dim=-3)
     idx = _nearest_cells(dist, Rf)
-    logd = dist.log_density
-    mass = dist.mass.to(torch.float64)
-    d = logd[idx]  # (n,)
-    # (n, M) comparisons, chunked over n; exact float equality is what a tie means here.
-    lo, hi = [], []
-    for dc in d.split(256):
-        greater = logd[None, :] > dc[:, None]
-        equal = logd[None, :] == dc[:, None]
-        lo_c = (greater.to(torch.float64) * mass).sum(-1)
-        lo.append(lo_c)
-        hi.append(lo_c + (equal.to(torch.float64) * mass).sum(-1))
-    lo_t = torch.cat(lo).clamp(0.0, 1.0)
-    hi_t = torch.cat(hi).clamp(0.0, 1.0)
-    return unflatten_batch_dims(lo_t, batch), unflatten_batch_dims(hi_t, batch)
+    logd = dist.log_density.to(torch.float64)
+    # Sort once: tail[i] is the mass of the cells whose density is >= the i-th smallest, so the
+    # mass at least as probable as d is tail[first index with density >= d] and the mass strictly
+    # more probable is tail[first index with density > d] (exact float equality is a tie).
+    ld_sorted, order = torch.sort(logd)
+    mass = dist.mass.to(torch.float64)[order]
+    tail = torch.cat([mass.flip(0).cumsum(0).flip(0), mass.new_zeros(1)])  # (M + 1,)
+    d = logd[idx].contiguous()  # (n,)
+    hi = tail[torch.searchsorted(ld_sorted, d, side="left")].clamp(0.0, 1.0)
+    lo = tail[torch.searchsorted(ld_sorted, d, side="right")].clamp(0.0, 1.0)
+    return lo.reshape(batch), hi.reshape(batch)
 
 
 def randomized_credible_mass(dist, R, *, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -49,7 +49,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims, unflatten_batch_dims
+from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims
 from kipode.calibration import DEFAULT_LEVELS, check_levels, coverage, level_key, randomized_credible_mass
 
 __all__ = [
@@ -114,7 +114,7 @@ def upper_bound(recursion: int) -> float:
 
     Example:
         >>> round(upper_bound(3), 3)
-        8.204
+        8.226
     """
     return math.log(grid_size(recursion) / math.pi**2)
 
@@ -206,7 +206,7 @@ def symmetric_mass(dist, R_true, symmetries) -> torch.Tensor:
     idx = _grid_nearest(dist, eq.reshape(-1, 3, 3)).reshape(eq.shape[:2])  # (n, S)
     mass = dist.mass.to(torch.float64)
     out = torch.stack([mass[torch.unique(row)].sum() for row in idx]) if len(idx) else mass.new_zeros(0)
-    return unflatten_batch_dims(out.clamp(0.0, 1.0), batch)
+    return out.clamp(0.0, 1.0).reshape(batch)  # (*,)
 
 
 def oracle_log_heatmaps(keypoints_2d, size: int, sigma: float = 1.0) -> torch.Tensor:

@@ -59,6 +59,7 @@ __all__ = [
     "plot_history",
     "make_datasets",
     "object_keypoints",
+    "export_model",
     "TRAIN_SEED_OFFSET",
     "VAL_SEED_OFFSET",
 ]
@@ -450,9 +451,13 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
         save_checkpoint(last_path, model, meta_now(), training=training)
         _atomic_write_text(out / "history.json", json.dumps(history, indent=1))
 
+    last_plot = [-math.inf]
+
     def write_model(final: bool = False):
         save_checkpoint(out / "model.pt", model, meta_now(final=final))
-        plot_history(history, out / "loss_curve.png")
+        if final or time.monotonic() - last_plot[0] > 60:  # drawing costs about a second
+            plot_history(history, out / "loss_curve.png")
+            last_plot[0] = time.monotonic()
 
     def run_validation():
         if not val_items:
@@ -474,6 +479,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
 
     if step >= total_steps:
         log(f"nothing to do: the run is complete at step {step} of {total_steps}")
+        history["step"], history["epoch"] = step, epoch + step_in_epoch / steps_per_epoch
         write_model(final=True)
         return history
 
@@ -545,6 +551,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     finally:
         bar.close()
     history["seconds"] = seconds_before + time.monotonic() - run_start
+    history["step"], history["epoch"] = step, epoch + step_in_epoch / steps_per_epoch
     write_last()
     write_model(final=True)
     log(f"done: {step} steps in {history['seconds'] / 60:.1f} min; {history['train_images_per_s']:.1f} "

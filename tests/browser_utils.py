@@ -571,16 +571,13 @@ class NotebookPage:
     def image(self, css_class: str, name: str) -> dict[str, float]:
         """Check the widget is a loaded ``<img>``; screenshot it as ``name`` and measure it."""
         img = self.widget(css_class).first
-        info = img.evaluate(
-            "e => ({tag: e.tagName, complete: e.complete, natural: e.naturalWidth * e.naturalHeight})"
-        )
-        assert info["tag"] == "IMG", f"the {css_class} widget renders as <{info['tag'].lower()}>, not <img>"
+        tag = img.evaluate("e => e.tagName")
+        assert tag == "IMG", f"the {css_class} widget renders as <{tag.lower()}>, not <img>"
         img.scroll_into_view_if_needed()
         self.page.wait_for_function(
             "e => e.complete && e.naturalWidth > 0", arg=img.element_handle(), timeout=10_000
         )
-        stats = image_stats(img.screenshot(path=self.shots / f"{self.label}-{name}.png"))
-        return stats
+        return image_stats(img.screenshot(path=self.shots / f"{self.label}-{name}.png"))
 
     # --- what can show an error ----------------------------------------------------------------
 
@@ -626,17 +623,18 @@ class NotebookPage:
         return path
 
 
-def _settle(nb: NotebookPage, old_label: str, timeout: float) -> str:
+def _settle(nb: NotebookPage, old_label: str, log_before: int, timeout: float) -> str:
     """Wait for the label to change and the kernel to go idle, or for an error to show.
 
     Returns the label's text once it has been stable (and the kernel idle) for half a second,
-    or when the error area fills or the Log Console gets an entry, or at ``timeout``.
+    or when the error area fills or the Log Console gets a new entry (it held ``log_before``),
+    or at ``timeout``.
     """
     deadline = time.monotonic() + timeout
     last, stable_since = None, time.monotonic()
     while time.monotonic() < deadline:
         label = nb.text(EXPLORER_CLASSES["loglik"])
-        if nb.text(EXPLORER_CLASSES["error"]) or nb.log_console_count():
+        if nb.text(EXPLORER_CLASSES["error"]) or nb.log_console_count() > log_before:
             return label
         idle = nb.kernel_idle()
         if label != last:
@@ -652,7 +650,9 @@ def _assert_no_errors(nb: NotebookPage, after: str) -> None:
     shown = nb.text(EXPLORER_CLASSES["error"])
     assert not shown, f"after {after}, the explorer's error area (kipode-error) shows:\n{shown}"
     logged = nb.log_console_errors()
-    assert not logged, f"after {after}, the Log Console shows an error:\n" + "\n".join(logged)[-3000:]
+    assert not logged, (
+        f"after {after}, the Log Console shows {len(logged)} error(s); the last ends:\n{logged[-1][-1500:]}"
+    )
     bad = nb.widget_errors()
     assert not bad, f"after {after}, the browser console shows widget errors: " + "; ".join(map(str, bad))
 
@@ -687,10 +687,23 @@ def check_explorer(nb: NotebookPage, *, run_timeout: float = 90.0, react_timeout
         raise
 
 
+def _check_images(nb: NotebookPage, step: str) -> dict[str, dict[str, float]]:
+    """Screenshot and measure the explorer's images; fail if one is tiny or blank."""
+    images = {}
+    for name in EXPLORER_CLASSES["images"]:
+        stats = nb.image(name, f"{step}-{name.removeprefix('kipode-')}")
+        assert stats["width"] >= 16 and stats["height"] >= 16, f"{name} is tiny ({step}): {stats}"
+        assert stats["std"] > 2.0 and stats["varied"] > 0.01, f"{name} looks blank ({step}): {stats}"
+        images[f"{name}-{step}"] = stats
+    return images
+
+
 def _check_explorer(nb: NotebookPage, run_timeout: float, react_timeout: float) -> dict:
     c = EXPLORER_CLASSES
     nb.run_all(timeout=run_timeout)
     explorer = nb.find_explorer()
+
+    # The contract's parts, once each.
     for name in (*c["sliders"], c["approx"], c["loglik"], *c["images"], c["error"]):
         found = explorer.locator(f".{name}").count()
         assert found == 1, f"the explorer has {found} elements with class {name!r}, expected 1"
@@ -701,31 +714,31 @@ def _check_explorer(nb: NotebookPage, run_timeout: float, react_timeout: float) 
     options = approx.locator("button.widget-toggle-button").all_inner_texts()
     assert tuple(o.strip() for o in options) == APPROX_OPTIONS, f"kipode-approx options: {options}"
     active = approx.locator("button.mod-active").inner_text().strip()
-    nb.page.wait_for_timeout(300)
+    start_label = nb.text(c["loglik"])
+    parse_loglik(start_label)
+    nb.page.wait_for_timeout(300)  # let the images paint before the screenshots
     explorer.screenshot(path=nb.shots / f"{nb.label}-1-explorer.png")
     nb.screenshot("1-page")
     _assert_no_errors(nb, "running the notebook")
+    images = _check_images(nb, "start")
 
-    images = {}
-    for step in ("start", "moved"):
-        if step == "moved":
-            start_label = nb.text(c["loglik"])
-            readout = nb.drag_slider(c["sliders"][0], 0.8)
-            assert readout[0] != readout[1], f"dragging kipode-rx did not move it (readout {readout})"
-            moved_label = _settle(nb, start_label, react_timeout)
-            _assert_no_errors(nb, f"dragging kipode-rx from {readout[0]} to {readout[1]}")
-            target = "independent" if active != "independent" else "coupled"
-            nb.click_toggle(c["approx"], target)
-            toggled_label = _settle(nb, moved_label, react_timeout)
-            _assert_no_errors(nb, f"switching kipode-approx from {active} to {target}")
-            nb.page.wait_for_timeout(300)
-            explorer.screenshot(path=nb.shots / f"{nb.label}-2-explorer-moved.png")
-            nb.screenshot("2-page-moved")
-        for name in c["images"]:
-            stats = nb.image(name, f"{step}-{name.removeprefix('kipode-')}")
-            assert stats["width"] >= 16 and stats["height"] >= 16, f"{name} is tiny: {stats}"
-            assert stats["std"] > 2.0 and stats["varied"] > 0.01, f"{name} looks blank ({step}): {stats}"
-            images[f"{name}-{step}"] = stats
+    # Move a rotation slider with the mouse.
+    logged = nb.log_console_count()
+    readout = nb.drag_slider(c["sliders"][0], 0.8)
+    assert readout[0] != readout[1], f"dragging kipode-rx did not move it (readout {readout})"
+    moved_label = _settle(nb, start_label, logged, react_timeout)
+    _assert_no_errors(nb, f"dragging kipode-rx from {readout[0]} to {readout[1]}")
+
+    # Switch the approximation (coupled <-> independent).
+    target = "independent" if active != "independent" else "coupled"
+    logged = nb.log_console_count()
+    nb.click_toggle(c["approx"], target)
+    toggled_label = _settle(nb, moved_label, logged, react_timeout)
+    _assert_no_errors(nb, f"switching kipode-approx from {active} to {target}")
+    nb.page.wait_for_timeout(300)
+    explorer.screenshot(path=nb.shots / f"{nb.label}-2-explorer-moved.png")
+    nb.screenshot("2-page-moved")
+    images |= _check_images(nb, "moved")
 
     values = [parse_loglik(t) for t in (start_label, moved_label, toggled_label)]
     assert values[1] != values[0], (

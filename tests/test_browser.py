@@ -267,7 +267,8 @@ def test_harness_on_fake_explorer(lab, open_notebook):
 def test_harness_fails_when_callback_raises(lab, open_notebook, fail, shown):
     t0 = time.monotonic()
     nb = open_notebook(lab, f"fake_explorer_{fail}.ipynb", f"fake-raises-{fail}")
-    with pytest.raises(AssertionError, match=f"(?s)after dragging kipode-rx.*{shown}.*fails on purpose") as exc:
+    expected = f"(?s)after dragging kipode-rx.*{shown}.*fails on purpose"
+    with pytest.raises(AssertionError, match=expected) as exc:
         check_explorer(nb)
     _record(f"fake-raises-{fail}", {"failure": str(exc.value), "timings": nb.timings}, t0)
 

@@ -1,0 +1,298 @@
+import math
+import warnings
+
+import pytest
+import torch
+
+from kipode import ShapeError, so3
+from kipode import likelihood as lk
+from kipode.camera import project, transform_points
+from kipode.likelihood import (
+    MIN_LOG_PROB,
+    approx_tau,
+    grid_log_likelihood,
+    out_of_crop_floor,
+    per_keypoint_log_likelihood,
+    pose_log_likelihood,
+    translation_grid,
+    translation_offsets,
+)
+from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
+from tests.likelihood_helpers import (
+    K_CROP,
+    R_CROP,
+    T_OBJ,
+    object_keypoints,
+    pose_log_heatmaps,
+    smooth_random_log_heatmaps,
+)
+
+GEN = lambda seed: torch.Generator().manual_seed(seed)  # noqa: E731
+
+
+def reference_per_keypoint(h, kp, R, t, K, interpolation="bilinear"):
+    """An independent implementation: project with kipode.camera, read with ``grid_sample``.
+
+    ``align_corners=True`` puts -1 and 1 on the centres of the outer pixels and ``border``
+    padding clamps to them: exactly the module's rule inside the crop. Outside the crop: the floor.
+    """
+    n, r, _ = h.shape
+    floor = h.reshape(n, -1).amin(-1).clamp(min=MIN_LOG_PROB)
+    X = transform_points(R, t, kp)  # (B, N, 3)
+    uv = project(X, K)  # (B, N, 2)
+    grid = (uv / (r - 1) * 2 - 1).permute(1, 0, 2)[:, :, None, :]  # (N, B, 1, 2)
+    table = torch.maximum(h, floor[:, None, None])[:, None]  # (N, 1, r, r)
+    val = torch.nn.functional.grid_sample(table, grid, mode=interpolation, padding_mode="border",
+                                          align_corners=True)[:, 0, :, 0].T  # (B, N)
+    inside = ((uv >= -0.5) & (uv <= r - 0.5)).all(-1)
+    return torch.where(inside, val, floor)
+
+
+def random_poses(n, seed, dtype=torch.float64, spread=0.01):
+    g = GEN(seed)
+    R = so3.random_rotations(n, generator=g, dtype=dtype)
+    t = T_OBJ.to(dtype) + spread * torch.randn(n, 3, generator=g, dtype=dtype)
+    return R, t
+
+
+@pytest.mark.parametrize("interpolation", ["bilinear", "nearest"])
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_per_keypoint_matches_grid_sample_reference(interpolation, dtype):
+    h = smooth_random_log_heatmaps(16, dtype=dtype)
+    kp = object_keypoints().to(dtype)
+    R, t = random_poses(300, seed=1, dtype=dtype, spread=0.03)  # some keypoints leave the crop
+    got = per_keypoint_log_likelihood(h, kp, R, t, K_CROP.to(dtype), interpolation=interpolation)
+    want = reference_per_keypoint(h, kp, R, t, K_CROP.to(dtype), interpolation)
+    assert got.shape == (300, 16) and got.dtype == dtype
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(got, want, atol=tol, rtol=0)
+    floor = out_of_crop_floor(h)
+    outside = got == floor
+    assert 0 < int(outside.sum()) < got.numel()  # the test really has both cases
+
+
+def test_bilinear_reads_pixels_and_interpolates_logs():
+    """At a pixel centre the value is the pixel's; halfway between two pixels, the mean of their logs."""
+    h = smooth_random_log_heatmaps(1, r=8)
+    K = torch.tensor([[100.0, 0, 0], [0, 100.0, 0], [0, 0, 1]], dtype=torch.float64)
+    # keypoint at the origin, t puts it at pixel (u, v) = 100 * (x, y) for z = 1
+    for u, v in [(3.0, 5.0), (3.5, 5.0), (3.0, 5.5), (3.25, 5.75)]:
+        t = torch.tensor([u / 100, v / 100, 1.0], dtype=torch.float64)
+        got = float(per_keypoint_log_likelihood(h, torch.zeros(1, 3, dtype=torch.float64), torch.eye(3,
+                    dtype=torch.float64), t, K)[0])
+        u0, v0, a, b = int(u), int(v), u - int(u), v - int(v)
+        H = h[0]
+        want = ((1 - a) * (1 - b) * H[v0, u0] + a * (1 - b) * H[v0, u0 + 1] + (1 - a) * b * H[v0 + 1, u0]
+                + a * b * H[v0 + 1, u0 + 1])
+        assert got == pytest.approx(float(want), abs=1e-12)
+
+
+def test_out_of_crop_floor_is_the_least_likely_pixel():
+    h = smooth_random_log_heatmaps(2, r=8)
+    K = torch.tensor([[100.0, 0, 3.5], [0, 100.0, 3.5], [0, 0, 1]], dtype=torch.float64)
+    kp = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]], dtype=torch.float64)  # 2nd at u = 8.5: outside
+    val = per_keypoint_log_likelihood(h, kp, torch.eye(3, dtype=torch.float64),
+                                      torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), K)
+    assert float(val[1]) == float(h[1].min())
+    assert float(val[0]) > float(h[0].min())
+    # the crop's border: u = 7.49 is inside (reads the edge column), u = 7.51 outside
+    for du, inside in [(0.0399, True), (0.0401, False)]:
+        kp2 = torch.tensor([[du, 0.0, 0.0]], dtype=torch.float64)
+        v = per_keypoint_log_likelihood(h[:1], kp2, torch.eye(3, dtype=torch.float64),
+                                        torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), K)
+        assert (float(v) == float(h[0].min())) != inside
+
+
+def test_minus_inf_pixels_and_far_keypoints_give_finite_values():
+    h = pose_log_heatmaps(torch.eye(3, dtype=torch.float64), object_keypoints(), sigma=1.0)
+    h = torch.where(h < -300, torch.tensor(-math.inf, dtype=h.dtype), h)  # zero probability far away
+    assert bool(torch.isinf(h).any())
+    R, t = random_poses(200, seed=2, spread=0.05)
+    val = per_keypoint_log_likelihood(h, object_keypoints(), R, t, K_CROP)
+    assert bool(torch.isfinite(val).all()) and float(val.min()) >= MIN_LOG_PROB
+    ll = pose_log_likelihood(h, object_keypoints(), R, t, K_CROP, approx="independent")
+    assert bool(torch.isfinite(ll).all())
+    torch.testing.assert_close(out_of_crop_floor(h), torch.full((16,), MIN_LOG_PROB, dtype=h.dtype))
+
+
+def test_approximations_scale_the_summed_log():
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    R, t = random_poses(50, seed=3)
+    per = per_keypoint_log_likelihood(h, kp, R, t, K_CROP)
+    ind = pose_log_likelihood(h, kp, R, t, K_CROP, approx="independent")
+    torch.testing.assert_close(ind, per.sum(-1))  # Eq. 4
+    coupled = pose_log_likelihood(h, kp, R, t, K_CROP, approx="coupled")
+    torch.testing.assert_close(coupled, per.mean(-1))  # Eq. 6
+    torch.testing.assert_close(pose_log_likelihood(h, kp, R, t, K_CROP, approx=4.0), ind / 4)
+    torch.testing.assert_close(pose_log_likelihood(h, kp, R, t, K_CROP, approx=1), ind)
+    torch.testing.assert_close(pose_log_likelihood(h, kp, R, t, K_CROP, approx=16.0),
+                               pose_log_likelihood(h, kp, R, t, K_CROP))
+    assert approx_tau("coupled", 16) == 16.0 and approx_tau("independent", 16) == 1.0
+
+
+def test_true_pose_is_most_likely_under_perfect_heatmaps():
+    kp = object_keypoints()
+    R0 = so3.random_rotations(1, generator=GEN(4), dtype=torch.float64)[0]
+    h = pose_log_heatmaps(R0, kp, sigma=1.5)
+    small = so3.rotvec_to_rotmat(0.05 * torch.randn(100, 3, generator=GEN(5), dtype=torch.float64))
+    ll = pose_log_likelihood(h, kp, torch.cat([R0[None], R0 @ small]), T_OBJ, K_CROP)
+    assert int(ll.argmax()) == 0
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES)
+def test_batch_shapes_broadcast(batch):
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    n = math.prod(batch)
+    R, t = random_poses(max(n, 5), seed=6)
+    R = R[:n].reshape(*batch, 3, 3)
+    assert pose_log_likelihood(h, kp, R, T_OBJ, K_CROP).shape == batch
+    assert per_keypoint_log_likelihood(h, kp, R, T_OBJ, K_CROP).shape == (*batch, 16)
+    # one rotation, many translations
+    assert pose_log_likelihood(h, kp, torch.eye(3), t[:5], K_CROP).shape == (5,)
+    flat = pose_log_likelihood(h, kp, R.reshape(-1, 3, 3), T_OBJ, K_CROP)
+    torch.testing.assert_close(pose_log_likelihood(h, kp, R, T_OBJ, K_CROP).reshape(-1), flat)
+
+
+def test_dtype_follows_heatmaps():
+    h = smooth_random_log_heatmaps(16, dtype=torch.float32)
+    out = pose_log_likelihood(h, object_keypoints(), torch.eye(3), T_OBJ.float(), K_CROP)
+    assert out.dtype == torch.float32
+    # float64 poses promote the computation
+    assert pose_log_likelihood(h, object_keypoints(), torch.eye(3), T_OBJ, K_CROP).dtype == torch.float64
+    out64 = pose_log_likelihood(h.double(), object_keypoints(), torch.eye(3), T_OBJ, K_CROP)
+    assert out64.dtype == torch.float64
+    assert float(out) == pytest.approx(float(out64), abs=1e-4)
+
+
+def test_gradient_with_respect_to_translation():
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    R = so3.random_rotations(1, generator=GEN(7), dtype=torch.float64)[0]
+    t = (T_OBJ + torch.tensor([0.001, -0.002, 0.0], dtype=torch.float64)).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: pose_log_likelihood(h, kp, R, t, K_CROP), (t,))
+
+
+@pytest.mark.parametrize("interpolation", ["bilinear", "nearest"])
+@pytest.mark.parametrize("approx", ["coupled", "independent", 3.0])
+def test_grid_path_equals_every_pose_evaluated(interpolation, approx):
+    """The separable, chunked engine equals logsumexp over the explicit translation grid."""
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    R = so3.random_rotations(700, generator=GEN(8), dtype=torch.float64)
+    t_est = T_OBJ + torch.tensor([0.002, -0.001, 0.01], dtype=torch.float64)
+    fast = grid_log_likelihood(h, kp, R, t_est, K_CROP, 5, 0.004, approx, interpolation, chunk_size=97)
+    tg = translation_grid(t_est, 5, 0.004)  # (25, 3)
+    naive = torch.logsumexp(pose_log_likelihood(h, kp, R[:, None], tg, K_CROP, approx, interpolation), -1)
+    torch.testing.assert_close(fast, naive, atol=1e-9, rtol=0)
+    # float32 agrees with float64 to 1e-4
+    fast32 = grid_log_likelihood(h.float(), kp, R.float(), t_est, K_CROP, 5, 0.004, approx, interpolation)
+    assert fast32.dtype == torch.float32
+    assert float((fast32.double() - naive).abs().max()) < 1e-4
+
+
+def test_grid_path_with_skew_falls_back_to_every_pose():
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    K = K_CROP.clone()
+    K[0, 1] = 3.0
+    R = so3.random_rotations(40, generator=GEN(9), dtype=torch.float64)
+    got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002)
+    want = torch.logsumexp(pose_log_likelihood(h, kp, R[:, None], translation_grid(T_OBJ, 3, 0.002), K), -1)
+    torch.testing.assert_close(got, want)
+
+
+def test_translation_grid_layout():
+    off = translation_offsets(11, 0.010, dtype=torch.float64)
+    torch.testing.assert_close(off, torch.arange(-5, 6, dtype=torch.float64) * 1e-3)
+    tg = translation_grid(T_OBJ, 11, 0.010)
+    assert tg.shape == (121, 3)
+    torch.testing.assert_close(tg[12] - T_OBJ, torch.tensor([-0.004, -0.004, 0.0], dtype=torch.float64))
+    assert bool((tg[:, 2] == T_OBJ[2]).all())
+    torch.testing.assert_close(translation_grid(T_OBJ, 1, 0.01), T_OBJ[None])
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch):
+    h = smooth_random_log_heatmaps(4, r=16)
+    kp = object_keypoints(4)
+    K = torch.tensor([[60.0, 0, 7.5], [0, 60.0, 7.5], [0, 0, 1]], dtype=torch.float64)
+    R = so3.random_rotations(10, generator=GEN(10), dtype=torch.float64)
+
+    def broken(*args):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(lk, "_compiled_kernel", lambda device_type: broken)
+    with pytest.warns(RuntimeWarning, match="eager"):
+        got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=True)
+    lk._COMPILE_FAILED.discard("cpu")
+    torch.testing.assert_close(got, grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=False))
+
+
+def test_compile_switch(monkeypatch):
+    monkeypatch.setenv("KIPODE_COMPILE", "0")
+    assert not lk._use_compile(None, 10**9)
+    monkeypatch.setenv("KIPODE_COMPILE", "1")
+    assert lk._use_compile(None, 10)
+    monkeypatch.delenv("KIPODE_COMPILE")
+    monkeypatch.setenv("KIPODE_QUICK", "0")
+    assert lk._use_compile(None, 10**9) and not lk._use_compile(None, 10)
+    monkeypatch.setenv("KIPODE_QUICK", "1")
+    assert not lk._use_compile(None, 10**9)
+    assert lk._use_compile(True, 1) and not lk._use_compile(False, 10**9)
+
+
+def test_bad_input_is_named():
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    R, t = torch.eye(3), T_OBJ
+    with pytest.raises(ShapeError, match="log_heatmaps"):
+        pose_log_likelihood(h[0], kp, R, t, K_CROP)
+    with pytest.raises(ShapeError, match="log_heatmaps"):
+        pose_log_likelihood(h[:, :, :-1], kp, R, t, K_CROP)
+    with pytest.raises(ShapeError, match="keypoints"):
+        pose_log_likelihood(h, kp[:5], R, t, K_CROP)
+    with pytest.raises(ShapeError, match="R"):
+        pose_log_likelihood(h, kp, torch.eye(2), t, K_CROP)
+    with pytest.raises(ShapeError, match="t"):
+        pose_log_likelihood(h, kp, R, t[:2], K_CROP)
+    nan = h.clone()
+    nan[3, 2, 2] = math.nan
+    with pytest.raises(ValueError, match="log_heatmaps: contains 1 NaN"):
+        pose_log_likelihood(nan, kp, R, t, K_CROP)
+    dead = h.clone()
+    dead[5] = -math.inf
+    with pytest.raises(ValueError, match=r"channel\(s\) \[5\] are -inf everywhere"):
+        pose_log_likelihood(dead, kp, R, t, K_CROP)
+    with pytest.raises(ValueError, match="channel 0 is not normalised"):
+        pose_log_likelihood(h + 1.0, kp, R, t, K_CROP)
+    with pytest.raises(ValueError, match="K"):
+        pose_log_likelihood(h, kp, R, t, torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="depth"):
+        pose_log_likelihood(h, kp, R, torch.tensor([0.0, 0.0, -0.5]), K_CROP)
+    with pytest.raises(ValueError, match="t_est"):
+        grid_log_likelihood(h, kp, R, torch.tensor([0.0, 0.0, 0.03]), K_CROP)
+    with pytest.raises(ValueError, match="approx"):
+        pose_log_likelihood(h, kp, R, t, K_CROP, approx="joint")
+    with pytest.raises(ValueError, match="approx"):
+        pose_log_likelihood(h, kp, R, t, K_CROP, approx=-1.0)
+    with pytest.raises(TypeError, match="approx"):
+        pose_log_likelihood(h, kp, R, t, K_CROP, approx=True)
+    with pytest.raises(ValueError, match="interpolation"):
+        pose_log_likelihood(h, kp, R, t, K_CROP, interpolation="cubic")
+    with pytest.raises(ValueError, match="translation_steps"):
+        grid_log_likelihood(h, kp, R, t, K_CROP, translation_steps=0)
+    with pytest.raises(ValueError, match="chunk_size"):
+        grid_log_likelihood(h, kp, R, t, K_CROP, chunk_size=0)
+
+
+def test_uniform_heatmaps_give_uniform_values():
+    n, r = 16, R_CROP
+    h = torch.full((n, r, r), -math.log(r * r), dtype=torch.float64)
+    R, t = random_poses(20, seed=11)
+    torch.testing.assert_close(per_keypoint_log_likelihood(h, object_keypoints(), R, t, K_CROP),
+                               torch.full((20, n), -math.log(r * r), dtype=torch.float64))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning on the plain eager path
+        g = grid_log_likelihood(h, object_keypoints(), R, T_OBJ, K_CROP, 3, 0.002)
+    torch.testing.assert_close(g, torch.full((20,), -math.log(r * r) + math.log(9), dtype=torch.float64))
