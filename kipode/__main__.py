@@ -6,6 +6,8 @@ in the order ``--help`` shows them. Commands:
 
 * ``train``: train the keypoint U-Net (:mod:`kipode.train`), e.g.
   ``python -m kipode train --dataset synthetic --out runs/demo --epochs 2 --quick``.
+* ``evaluate``: the paper's meanLL protocol with calibration (:mod:`kipode.evaluate`), e.g.
+  ``python -m kipode evaluate --seed 1 --images-per-object 20 --recursion 3 --json out.json``.
 """
 
 from __future__ import annotations
@@ -87,9 +89,27 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_evaluate(sub) -> None:
+    from kipode.evaluate import add_cli_arguments
+
+    p = sub.add_parser("evaluate", help="the paper's meanLL protocol, calibration and a per-object table",
+                       description="Evaluate a model (the shipped one by default) on a fresh synthetic test "
+                                   "set or a BOP split: meanLL per object beside the uniform -2.29 and the "
+                                   "upper bound log(M / pi^2), spread, coverage of the 0.5 / 0.9 / 0.95 "
+                                   "credible regions; --json writes the results.")
+    add_cli_arguments(p)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from kipode.evaluate import run_cli
+
+    return run_cli(args)
+
+
 # (name, add-parser function, run function), in --help order. Add new commands here.
 COMMANDS: list[tuple[str, Callable, Callable[[argparse.Namespace], int]]] = [
     ("train", _add_train, _run_train),
+    ("evaluate", _add_evaluate, _run_evaluate),
 ]
 
 

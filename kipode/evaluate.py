@@ -415,7 +415,7 @@ class EvaluationResult:
             f"HEALPix recursion {self.recursion} (M = {grid_size(self.recursion)}), "
             f"approx {approx_label(self.approx)}; uniform {self.uniform_ll:.3f}, "
             f"upper bound {self.upper_bound:.3f}",
-            f"{'object':<12}{'n':>4}{'meanLL':>9}{'spread':>9}{cov_head}"
+            f"{'object':<12}{'n':>4}{'meanLL':>9}{'spread_deg':>11}{cov_head}"
             f"{'  true mass':>11}{'  sym mass':>10}",
         ]
         for name, o in self.objects.items():
@@ -424,10 +424,10 @@ class EvaluationResult:
             sms = o.symmetric_masses
             sm = f"{sum(sms) / len(sms):10.3f}" if sms else f"{'-':>10}"
             flag = " *" if o.mean_ll < self.uniform_ll else ""
-            lines.append(f"{name:<12}{o.n:>4}{o.mean_ll:9.3f}{o.spread_deg:8.1f}d{cov}{tm:11.3f}{sm}{flag}")
+            lines.append(f"{name:<12}{o.n:>4}{o.mean_ll:9.3f}{o.spread_deg:11.1f}{cov}{tm:11.3f}{sm}{flag}")
         total = "".join(f"  {c:8.2f}" for c in self.coverage().values())
         lines.append(f"{'all objects':<12}{sum(o.n for o in self.objects.values()):>4}{self.mean_ll:9.3f}"
-                     f"{'':9}{total}")
+                     f"{'':11}{total}")
         lines.append(f"{'uniform':<12}{'':4}{self.uniform_ll:9.3f}")
         lines.append(f"{'upper bound':<12}{'':4}{self.upper_bound:9.3f}")
         if any(o.mean_ll < self.uniform_ll for o in self.objects.values()):
@@ -724,7 +724,8 @@ def make_cases(
     flush()
     if not cases:
         raise ValueError("dataset: no items to evaluate")
-    return cases
+    order = {name: oid for oid, name in sorted(names.items(), reverse=True)}
+    return sorted(cases, key=lambda c: order.get(c.name, 1 << 30))  # by obj_id, stable within one
 
 
 def evaluate_model(
@@ -887,19 +888,24 @@ def _write_synthetic(root: Path, objects: Sequence[str], images_per_object: int,
 def add_cli_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``evaluate`` subcommand's options to ``parser``."""
     parser.add_argument("--checkpoint", default=None,
-                        help="model checkpoint (default: the shipped model under data/models/)")
+                        help="model checkpoint (default: the shipped model, data/models/default.pt)")
     parser.add_argument("--oracle", type=float, default=None, metavar="SIGMA_PX",
                         help="use Gaussian heatmaps of this width (pixels) around the true keypoints "
                              "instead of a model: an ideal-network reference and a smoke test")
     parser.add_argument("--dataset", default="synthetic",
-                        help="'synthetic' (a fresh test set made from --seed) or the root of a BOP dataset")
-    parser.add_argument("--split", default="test", help="BOP split to read (default: test)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the test set, crops and position noise")
-    parser.add_argument("--images-per-object", type=int, default=20, help="test images per object")
+                        help="'synthetic' (a fresh test set made from --seed, cached under build/cache) "
+                             "or the root of a BOP dataset (default: %(default)s)")
+    parser.add_argument("--split", default="test", help="BOP split to read (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the test set, the crops and the position noise (default: %(default)s)")
+    parser.add_argument("--images-per-object", type=int, default=20,
+                        help="test images per object (default: %(default)s)")
     parser.add_argument("--recursion", type=int, default=3,
-                        help="HEALPix recursion of the rotation grid (coarse-to-fine above 3)")
+                        help="HEALPix recursion of the rotation grid, coarse-to-fine above 3 "
+                             "(default: %(default)s)")
     parser.add_argument("--approx", default="coupled",
-                        help="'coupled' (Eq. 6), 'independent' (Eq. 4) or a number tau")
+                        help="'coupled' (Eq. 6), 'independent' (Eq. 4) or a number tau "
+                             "(default: %(default)s)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON here")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return parser

@@ -106,6 +106,7 @@ class TrainConfig:
         train_split, val_split: BOP split names of a dataset folder (``val_split`` missing:
             the last 5 % of the training images' crops are held out).
         cache_gb: keep up to this many GB of decoded training images in memory.
+        plot: draw ``loss_curve.png`` (at the end, and at epoch ends at most once a minute).
     """
 
     dataset: str = "synthetic"
@@ -139,6 +140,7 @@ class TrainConfig:
     train_split: str = "train"
     val_split: str = "val"
     cache_gb: float = 4.0
+    plot: bool = True
     extra: dict = field(default_factory=dict)
 
     def check(self) -> TrainConfig:
@@ -451,11 +453,11 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
         save_checkpoint(last_path, model, meta_now(), training=training)
         _atomic_write_text(out / "history.json", json.dumps(history, indent=1))
 
-    last_plot = [-math.inf]
+    last_plot = [time.monotonic()]
 
     def write_model(final: bool = False):
         save_checkpoint(out / "model.pt", model, meta_now(final=final))
-        if final or time.monotonic() - last_plot[0] > 60:  # drawing costs about a second
+        if config.plot and (final or time.monotonic() - last_plot[0] > 60):  # drawing takes seconds
             plot_history(history, out / "loss_curve.png")
             last_plot[0] = time.monotonic()
 

@@ -189,7 +189,8 @@ def plot_heatmaps(
         ax.set_ylim(h - 0.5, -0.5)
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.tight_layout(pad=0.3)
+    # Fixed margins (room for the titles); tight_layout would cost a draw on every call.
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.86, wspace=0.04)
     return fig
 
 
@@ -205,7 +206,7 @@ def _draw_colorwheel(fig: Figure, rect: Sequence[float]) -> None:
     ax.set_xticklabels(["0", "90", "180", "-90"], fontsize=6)
     ax.tick_params(pad=-2)
     ax.spines["polar"].set_visible(False)
-    ax.set_title("tilt", fontsize=7, pad=2)
+    ax.text(0, 0, "tilt", ha="center", va="center", fontsize=7)
 
 
 def plot_so3_distribution(

@@ -132,6 +132,8 @@ class PoseExplorer:
             raise ValueError(f"keypoints: none for obj_id {missing}; have {sorted(self.keypoints)}")
         self._heatmaps: dict[int, torch.Tensor] = {}
         self._dists: dict[tuple, object] = {}
+        self._heat_fig = None  # (index, Figure, markers) of the shown image
+        self._moll_fig = None  # ((index, approx, recursion), Figure, marker) of the shown distribution
         self.state: dict = {}
         self._suspended = False
         self._build_widgets(recursion)
@@ -189,6 +191,48 @@ class PoseExplorer:
                 as_tensor(item["K"], "K").double(), as_tensor(item["t_est"], "t_est").double(),
                 recursion=recursion, approx=approx)
         return self._dists[key]
+
+    # ------------------------------------------------------------------ pictures
+    # The figure of the shown image (and of the shown distribution) is kept: an update that only
+    # turns the pose moves the markers and redraws, instead of building the axes again.
+
+    def _heatmap_png(self, idx, item, logh, kp3d, R_true, t_true, K, kp_pose) -> bytes:
+        from matplotlib.figure import Figure
+
+        from kipode.viz import plot_heatmaps
+
+        if self._heat_fig is None or self._heat_fig[0] != idx:
+            kp_true = project(transform_points(R_true, t_true, kp3d), K)
+            fig = Figure(figsize=(2.0 * (1 + len(self.channels)), 2.2), dpi=72)
+            plot_heatmaps(item["image"], logh, None, self.channels, reference_2d=kp_true, fig=fig)
+            axes = fig.axes
+            markers = []
+            for k, c in enumerate(self.channels):  # a cross at the turned pose's keypoint c
+                for ax in (axes[k + 1], axes[0]):
+                    (line,) = ax.plot([], [], "+", color=f"C{k % 10}", ms=9, mew=1.8)
+                    markers.append((c, line))
+            self._heat_fig = (idx, fig, markers)
+        _, fig, markers = self._heat_fig
+        for c, line in markers:
+            line.set_data([kp_pose[c, 0]], [kp_pose[c, 1]])
+        return _png(fig)
+
+    def _mollweide_png(self, key, dist, R_true, R, label: str) -> bytes:
+        from matplotlib.figure import Figure
+
+        from kipode.viz import mollweide_coordinates, plot_so3_distribution
+
+        if self._moll_fig is None or self._moll_fig[0] != key:
+            fig = Figure(figsize=(5.6, 3.1), dpi=72)
+            ax = fig.add_subplot(111, projection="mollweide")
+            plot_so3_distribution(dist.grid, dist.mass, rotation_true=R_true, ax=ax,
+                                  title=f"p(R | I), recursion {key[2]}, {label}")
+            query = ax.scatter([0.0], [0.0], s=70, marker="x", c="black", linewidths=1.6, zorder=5)
+            self._moll_fig = (key, fig, query)
+        _, fig, query = self._moll_fig
+        lon, lat, _ = mollweide_coordinates(R)
+        query.set_offsets([[float(lon), float(lat)]])
+        return _png(fig)
 
     # ------------------------------------------------------------------ widgets
 
@@ -296,8 +340,6 @@ class PoseExplorer:
         the callbacks wrap it)."""
         from kipode.evaluate import UNIFORM_LL, approx_label, upper_bound
         from kipode.likelihood import per_keypoint_log_likelihood, pose_log_likelihood
-        from kipode.viz import plot_heatmaps, plot_so3_distribution
-
         start = time.perf_counter()
         self.tau_slider.disabled = self.approx_toggle.value != "tau"
         idx, approx, recursion = self.index, self.approx, int(self.recursion_slider.value)
@@ -316,17 +358,9 @@ class PoseExplorer:
         ll_pose = float(dist.log_likelihood(R))
         ll_true = float(dist.log_likelihood(R_true))
 
-        kp_pose = project(transform_points(R, t_true, kp3d), K)
-        kp_true = project(transform_points(R_true, t_true, kp3d), K)
-        from matplotlib.figure import Figure
-
-        fig_h = Figure(figsize=(2.0 * (1 + len(self.channels)), 2.2), dpi=72)
-        plot_heatmaps(item["image"], logh, kp_pose, self.channels, reference_2d=kp_true, fig=fig_h)
-        fig_m = Figure(figsize=(5.6, 3.1), dpi=72)
-        ax = fig_m.add_subplot(111, projection="mollweide")
-        plot_so3_distribution(dist.grid, dist.mass, rotation_true=R_true, ax=ax, rotation_query=R,
-                              title=f"p(R | I), recursion {recursion}, {approx_label(approx)}")
-        heat_png, moll_png = _png(fig_h), _png(fig_m)
+        kp_pose = project(transform_points(R, t_true, kp3d), K).detach().cpu().numpy()
+        heat_png = self._heatmap_png(idx, item, logh, kp3d, R_true, t_true, K, kp_pose)
+        moll_png = self._mollweide_png((idx, approx, recursion), dist, R_true, R, approx_label(approx))
 
         name = self.names.get(oid, f"obj_{oid:06d}")
         kp_text = ", ".join(f"k{i}: {float(v):.3f}" for i, v in enumerate(per_kp))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from kipode.camera import project, transform_points
@@ -47,3 +48,16 @@ def smooth_random_log_heatmaps(n: int, r: int = R_CROP, seed: int = 0, dtype=tor
     k = torch.ones(1, 1, 5, 5, dtype=torch.float64) / 25
     logits = 3 * torch.nn.functional.conv2d(noise, k, padding=2)[:, 0]
     return torch.log_softmax(logits.flatten(1), -1).view(n, r, r).to(dtype)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Run a test on one intra-op thread, then restore the setting.
+
+    The engine's eager kernels are many small parallel ops; on a shared, overloaded 2-core
+    machine two OpenMP threads made them up to 25 x slower than one (the results are the same).
+    """
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

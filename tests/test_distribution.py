@@ -20,6 +20,7 @@ from tests.likelihood_helpers import (
     T_OBJ,
     gaussian_log_heatmaps,
     object_keypoints,
+    one_thread,  # noqa: F401  (autouse fixture: one intra-op thread)
     pose_log_heatmaps,
     smooth_random_log_heatmaps,
 )
@@ -90,10 +91,9 @@ def test_coupled_stays_calibrated_where_independent_is_overconfident():
     out = {"coupled": [], "independent": []}
     for R in Rs:
         axis = torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0)
-        h = pose_log_heatmaps(R @ so3.rotvec_to_rotmat(axis * math.radians(25)), kp, sigma=2.0)
+        h = pose_log_heatmaps(R @ so3.rotvec_to_rotmat(axis * math.radians(25)), kp, sigma=2.0).float()
         for approx, lls in out.items():
-            d = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, translation_steps=5,
-                                      translation_extent=0.004, approx=approx)
+            d = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, approx=approx, **SMALL)
             lls.append(float(d.log_likelihood(R)))
     coupled = sum(out["coupled"]) / len(Rs)
     independent = sum(out["independent"]) / len(Rs)
@@ -155,10 +155,11 @@ def test_gaussian_distribution_reads_as_expected():
     # shifting the log density by a constant changes nothing
     d2 = RotationDistribution.from_log_density(d.grid, d.log_density + 5.0)
     torch.testing.assert_close(d2.log_density, d.log_density)
-    # the density falls away from the mode, and so does... the credible mass rises
+    # away from the mode the density falls and the credible mass grows
     far = R0 @ so3.rotvec_to_rotmat(torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64))
     assert float(d.log_likelihood(R0)) > float(d.log_likelihood(far))
-    assert float(d.credible_mass(R0)) < 0.01 < float(d.credible_mass(far)) <= 1.0
+    assert float(d.credible_mass(R0)) == pytest.approx(float(d.mass.max()))  # the top cell alone
+    assert float(d.mass.max()) < float(d.credible_mass(far)) <= 1.0
     assert float(d.spread(R0)) < float(d.spread(far))
 
 

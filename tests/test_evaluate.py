@@ -307,3 +307,28 @@ def test_recursion_sweep_dense_and_refined():
     assert abs(sw.mean_ll[1] - dense1) < 0.3  # coarse-to-fine close to dense
     assert all(m <= b for m, b in zip(sw.mean_ll, sw.upper_bound))
     assert set(sw.per_object) == {"a", "b"} and len(sw.seconds) == 2
+
+
+def test_cli_evaluate_writes_the_json(tmp_path, capsys):
+    from kipode.__main__ import main
+    from kipode.data.synthetic import write_dataset
+    from kipode.objects import make_object
+
+    root = tmp_path / "bop"
+    write_dataset(root, [make_object("box"), make_object("clamp")], split="test", n_images=3, width=160,
+                  height=120, K=[[266.7, 0, 79.5], [0, 266.9, 59.5], [0, 0, 1]], size_px=(50.0, 70.0),
+                  objects_per_image=(2, 2), progress=False, seed=3)
+    out = tmp_path / "out.json"
+    rc = main(["evaluate", "--oracle", "2", "--dataset", str(root), "--images-per-object", "2",
+               "--recursion", "1", "--seed", "1", "--json", str(out), "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "box" in printed and "clamp" in printed and "upper bound" in printed
+    js = json.loads(out.read_text())
+    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
+    assert list(js["objects"]) == ["box", "clamp"] and all(o["n"] == 2 for o in js["objects"].values())
+    # an oracle network beats the uniform distribution
+    assert js["mean_ll"] > uniform_ll()
+    assert main(["evaluate", "--oracle", "2", "--dataset", str(tmp_path / "missing"), "--no-progress"]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert main(["evaluate", "--oracle", "2", "--dataset", str(root), "--approx", "mixed"]) == 2

@@ -23,6 +23,7 @@ from tests.likelihood_helpers import (
     R_CROP,
     T_OBJ,
     object_keypoints,
+    one_thread,  # noqa: F401  (autouse fixture: one intra-op thread)
     pose_log_heatmaps,
     smooth_random_log_heatmaps,
 )

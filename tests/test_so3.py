@@ -7,6 +7,7 @@ import torch
 
 from kipode import ShapeError, so3
 from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
+from tests.likelihood_helpers import one_thread  # noqa: F401  (autouse: one intra-op thread)
 
 GEN = lambda seed: torch.Generator().manual_seed(seed)  # noqa: E731
 

@@ -73,7 +73,7 @@ class FakeCrops(Dataset):
 
 def _config(tmp_path, **kw):
     base = dict(out=str(tmp_path / "run"), epochs=3, batch_size=4, crop_size=R_CROP, width=WIDTH, lr=3e-3,
-                seed=0, log_every=1, val_every=0, checkpoint_minutes=0.0, n_keypoints=N_KP)
+                seed=0, log_every=1, val_every=0, checkpoint_minutes=0.0, n_keypoints=N_KP, plot=False)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -123,7 +123,7 @@ def test_resume_after_a_crash_is_exact(tmp_path):
 
 def test_records_and_exported_model(tmp_path):
     data = FakeCrops(8)
-    cfg = _config(tmp_path, epochs=2)
+    cfg = _config(tmp_path, epochs=2, plot=True)
     fit(_net(), data, cfg, keypoints=data.keypoints, names={1: "one", 2: "two"}, log=_quiet)
     out = tmp_path / "run"
     model, meta = load_model(out / "model.pt")

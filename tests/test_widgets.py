@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from kipode.camera import project, transform_points
+from kipode.evaluate import upper_bound
 from kipode.so3 import random_rotations
 from kipode.widgets import PoseExplorer, offset_rotation
 
@@ -16,7 +17,7 @@ K_CROP = torch.tensor([[300.0, 0.0, 23.5], [0.0, 300.0, 23.5], [0.0, 0.0, 1.0]],
 def _items(n_per_object=2, obj_ids=(1, 2), seed=0):
     """Crop items like CropDataset's, made without rendering: random images, known poses."""
     g = torch.Generator().manual_seed(seed)
-    kps = {o: (torch.rand(8, 3, generator=g, dtype=torch.float64) - 0.5) * 0.08 for o in obj_ids}
+    kps = {o: (torch.rand(8, 3, generator=g, dtype=torch.float64) - 0.5) * 0.06 for o in obj_ids}
     items = []
     for o in obj_ids:
         for R in random_rotations(n_per_object, generator=g, dtype=torch.float64):
@@ -42,10 +43,11 @@ def _number(ex) -> float:
 def test_explorer_contract_widgets_and_classes(explorer):
     ex = explorer
     assert isinstance(ex.widget, W.VBox) and "kipode-explorer" in ex.widget._dom_classes
-    for name, cls, kind in [("rx", "kipode-rx", W.FloatSlider), ("ry", "kipode-ry", W.FloatSlider),
-                            ("rz", "kipode-rz", W.FloatSlider), ("approx_toggle", "kipode-approx", W.ToggleButtons),
-                            ("loglik_label", "kipode-loglik", W.HTML), ("heatmap_image", "kipode-heatmaps", W.Image),
-                            ("mollweide_image", "kipode-mollweide", W.Image), ("error_html", "kipode-error", W.HTML)]:
+    contract = [("rx", "kipode-rx", W.FloatSlider), ("ry", "kipode-ry", W.FloatSlider),
+                ("rz", "kipode-rz", W.FloatSlider), ("approx_toggle", "kipode-approx", W.ToggleButtons),
+                ("loglik_label", "kipode-loglik", W.HTML), ("heatmap_image", "kipode-heatmaps", W.Image),
+                ("mollweide_image", "kipode-mollweide", W.Image), ("error_html", "kipode-error", W.HTML)]
+    for name, cls, kind in contract:
         w = getattr(ex, name)
         assert isinstance(w, kind) and cls in w._dom_classes, name
     assert isinstance(ex.object_dropdown, W.Dropdown) and isinstance(ex.image_slider, W.IntSlider)
@@ -101,7 +103,7 @@ def test_object_image_and_recursion_controls(explorer):
     assert ex.state["obj_id"] == 2 and ex.image_slider.value == 0 and ex.state["index"] == 2
     ex.recursion_slider.value = 2
     assert ex.state["recursion"] == 2
-    assert "upper bound 6.140" in ex.loglik_label.value
+    assert f"upper bound {upper_bound(2):.3f}" in ex.loglik_label.value
     # cached: going back to recursion 1 reuses the distribution
     n_cached = len(ex._dists)
     ex.recursion_slider.value = 1

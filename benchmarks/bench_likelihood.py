@@ -1,0 +1,181 @@
+"""Benchmark of the likelihood engine on the paper's setting (section 4), against a naive version.
+
+The paper normalises recursion 3 x 11 x 11 translations = 4.46 M poses (N = 16 keypoints,
+r = 128 px heatmaps) in about 100 ms on a GTX 1080 Ti. This script times, in one run:
+
+* naive: every pose built explicitly, its keypoints projected with ``kipode.camera``, the
+  heatmaps read by bilinear interpolation with four gathers, summed, log-sum-exp over the
+  translations (chunked over rotations so that it fits in memory);
+* the engine, eager and under ``torch.compile`` (with the compile time), each with the default
+  number of threads and with one thread;
+* recursion 5 dense (2.4 M rotations x 121 translations) with its peak extra memory, and the
+  coarse-to-fine path from recursion 3, with its log-likelihood error at the truth.
+
+It prints the figures and checks that every path agrees with the naive one (to 1e-4 in log density).
+
+Usage:
+    .venv/bin/python benchmarks/bench_likelihood.py           # the full run (a few minutes)
+    .venv/bin/python benchmarks/bench_likelihood.py --quick   # a smoke run at recursion 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+
+import torch
+
+from kipode import so3
+from kipode.camera import project, transform_points
+from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rotation_distribution
+from kipode.likelihood import MIN_LOG_PROB, grid_log_likelihood, translation_grid
+
+N, R_PX, STEPS, EXTENT = 16, 128, 11, 0.010
+
+
+def scene(seed: int = 0):
+    """A crop of an object ~12 cm across at 0.7 m, with network-like heatmaps around its keypoints."""
+    g = torch.Generator().manual_seed(seed)
+    kp = torch.randn(N, 3, generator=g) * torch.tensor([0.05, 0.035, 0.025])
+    kp = kp * (0.06 / kp.norm(dim=-1).max())
+    R_true = so3.random_rotations(1, generator=g)[0]
+    t_true = torch.tensor([0.01, -0.02, 0.7])
+    K = torch.tensor([[600.0, 0.0, 63.5], [0.0, 600.0, 63.5], [0.0, 0.0, 1.0]])
+    uv = project(transform_points(R_true, t_true, kp), K) + torch.randn(N, 2, generator=g)  # a bit off
+    ar = torch.arange(R_PX, dtype=torch.float32)
+    yy, xx = torch.meshgrid(ar, ar, indexing="ij")
+    d2 = (xx - uv[:, 0, None, None]) ** 2 + (yy - uv[:, 1, None, None]) ** 2
+    logits = torch.logaddexp(-d2 / (2 * 1.5**2), -d2 / (2 * 12.0**2) - 4.0)  # a peak with broad tails
+    h = torch.log_softmax(logits.flatten(1), -1).view(N, R_PX, R_PX)
+    t_est = t_true + torch.tensor([0.004, -0.003, 0.006])
+    return h, kp, K, R_true, t_est
+
+
+def naive_log_marginal(h, kp, K, grid, t_est, chunk: int = 256):
+    """``log sum_t exp((1/N) sum_i log p_i)`` with every pose built and projected explicitly."""
+    n, r, _ = h.shape
+    floor = h.reshape(n, -1).amin(-1).clamp(min=MIN_LOG_PROB)
+    H = torch.maximum(h, floor[:, None, None])
+    tg = translation_grid(t_est, STEPS, EXTENT)  # (T, 3)
+    ch = torch.arange(n)
+    out = []
+    for Rc in grid.split(chunk):
+        R = Rc[:, None].expand(-1, len(tg), 3, 3)  # (m, T, 3, 3): every pose
+        t = tg[None].expand(len(Rc), -1, 3)
+        uv = project(transform_points(R, t, kp), K)  # (m, T, N, 2)
+        u, v = uv[..., 0], uv[..., 1]
+        inside = (u >= -0.5) & (u <= r - 0.5) & (v >= -0.5) & (v <= r - 0.5)
+        u, v = u.clamp(0, r - 1), v.clamp(0, r - 1)
+        u0, v0 = u.floor().clamp(max=r - 2).long(), v.floor().clamp(max=r - 2).long()
+        a, b = u - u0, v - v0
+        val = ((1 - a) * (1 - b) * H[ch, v0, u0] + a * (1 - b) * H[ch, v0, u0 + 1]
+               + (1 - a) * b * H[ch, v0 + 1, u0] + a * b * H[ch, v0 + 1, u0 + 1])
+        val = torch.where(inside, val, floor)
+        out.append(torch.logsumexp(val.mean(-1), -1))  # coupled (Eq. 6), then the translations
+    return torch.cat(out)
+
+
+def best_of(f, repeat: int = 3) -> tuple[float, object]:
+    times, res = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        res = f()
+        times.append(time.perf_counter() - t0)
+    return min(times), res
+
+
+def normalise(ll: torch.Tensor) -> torch.Tensor:
+    return ll.double() - torch.logsumexp(ll.double(), 0) + math.log(len(ll) / math.pi**2)
+
+
+def peak_rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def reset_peak_rss() -> bool:
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # resets VmHWM to the current RSS (Linux >= 4.0)
+        return True
+    except OSError:
+        return False
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="recursion 2, no recursion 5 (a smoke run)")
+    args = ap.parse_args()
+    s = 2 if args.quick else 3
+    threads = torch.get_num_threads()
+    print(f"torch {torch.__version__}, {threads} threads, {os.cpu_count()} CPUs, "
+          f"load average {os.getloadavg()[0]:.1f} (the machine is shared: times vary)")
+    h, kp, K, R_true, t_est = scene()
+    grid = so3.healpix_grid(s)
+    poses = len(grid) * STEPS**2
+    print(f"setting: recursion {s} ({len(grid)} rotations) x {STEPS}x{STEPS} translations = {poses / 1e6:.2f} M "
+          f"poses, N={N}, r={R_PX}")
+
+    t_naive, naive = best_of(lambda: naive_log_marginal(h, kp, K, grid, t_est), repeat=1)
+    ref = normalise(naive)
+    rows = [("naive broadcast", threads, t_naive, 0.0)]
+
+    def engine(compile_):
+        return lambda: grid_log_likelihood(h, kp, grid, t_est, K, STEPS, EXTENT, compile=compile_)
+
+    t0 = time.perf_counter()
+    first = engine(True)()
+    t_compile = time.perf_counter() - t0
+    for compile_ in (False, True):
+        for n_threads in sorted({threads, 1}, reverse=True):
+            torch.set_num_threads(n_threads)
+            t, ll = best_of(engine(compile_))
+            rows.append((f"engine {'compiled' if compile_ else 'eager'}", n_threads, t,
+                         float((normalise(ll) - ref).abs().max())))
+    torch.set_num_threads(threads)
+    print(f"torch.compile: first call (compile + run) {t_compile:.1f} s; "
+          f"compiled vs naive max |d log p| {float((normalise(first) - ref).abs().max()):.2e}")
+    print(f"\n{'path':<18}{'threads':>8}{'time':>10}{'M poses/s':>11}{'x naive':>9}{'max |d log p|':>15}")
+    for name, n_threads, t, err in rows:
+        print(f"{name:<18}{n_threads:>8}{t * 1e3:>8.0f}ms{poses / t / 1e6:>11.1f}{t_naive / t:>9.1f}{err:>15.1e}")
+
+    if args.quick:
+        return
+    # recursion 5 dense: time and peak memory beyond what the process held before
+    torch.set_num_threads(threads)
+    can_reset = reset_peak_rss()
+    base = rss_mb()
+    t0 = time.perf_counter()
+    dense = rotation_distribution(h, kp, K, t_est, recursion=5)
+    t_dense = time.perf_counter() - t0
+    extra = peak_rss_mb() - base if can_reset else float("nan")
+    grid5_mb = so3.grid_size(5) * 9 * 4 / 2**20
+    print(f"\nrecursion 5 dense ({so3.grid_size(5) * STEPS**2 / 1e6:.0f} M poses, compiled): {t_dense:.2f} s "
+          f"(grid built in the same call), peak extra memory {extra:.0f} MB (of which the cached float32 "
+          f"grid {grid5_mb:.0f} MB)")
+    t, dense = best_of(lambda: rotation_distribution(h, kp, K, t_est, recursion=5), repeat=1)
+    print(f"recursion 5 dense again (grid cached): {t:.2f} s")
+    for coarse, keep in [(3, None), (3, 1024)]:
+        t, fine = best_of(lambda: refined_rotation_distribution(h, kp, K, t_est, recursion=5, coarse_recursion=coarse,
+                                                                keep=keep), repeat=2)
+        d_ll = float(fine.log_likelihood(R_true)) - float(dense.log_likelihood(R_true))
+        print(f"refined 3 -> 5 (keep {keep or 'default 4608'}): {t:.2f} s, {len(fine)} cells; log-likelihood "
+              f"at the truth {float(fine.log_likelihood(R_true)):.3f} vs dense "
+              f"{float(dense.log_likelihood(R_true)):.3f} (diff {d_ll:+.4f} nats; uniform {LOG_UNIFORM:.2f})")
+
+
+if __name__ == "__main__":
+    main()
