@@ -36,6 +36,9 @@ browser:
 lab: $(STAMP)
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks $(ROOT_FLAG) $(LAB_ARGS)
 
+# OpenMP threads that spin while waiting make torch 30-50x slower when the 2 cores are shared
+# (pytest, notebook kernels, JupyterLab): let them sleep instead.
+test: export OMP_WAIT_POLICY ?= PASSIVE
 test: $(STAMP) browser
 	$(PY) -m ruff check kipode tests benchmarks
 	$(PY) -m pytest $(PYTEST_ARGS)

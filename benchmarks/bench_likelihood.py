@@ -77,13 +77,15 @@ def naive_log_marginal(h, kp, K, grid, t_est, chunk: int = 256):
     return torch.cat(out)
 
 
-def best_of(f, repeat: int = 3) -> tuple[float, object]:
-    times, res = [], None
+def best_of(f, repeat: int = 3) -> tuple[float, float, object]:
+    """The best wall-clock and process CPU seconds of ``repeat`` calls, and the last result."""
+    walls, cpus, res = [], [], None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         res = f()
-        times.append(time.perf_counter() - t0)
-    return min(times), res
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus), res
 
 
 def normalise(ll: torch.Tensor) -> torch.Tensor:
@@ -126,12 +128,21 @@ def main():
     h, kp, K, R_true, t_est = scene()
     grid = so3.healpix_grid(s)
     poses = len(grid) * STEPS**2
-    print(f"setting: recursion {s} ({len(grid)} rotations) x {STEPS}x{STEPS} translations = {poses / 1e6:.2f} M "
-          f"poses, N={N}, r={R_PX}")
+    print(f"setting: recursion {s} ({len(grid)} rotations) x {STEPS}x{STEPS} translations = "
+          f"{poses / 1e6:.2f} M poses, N={N}, r={R_PX}")
 
-    t_naive, naive = best_of(lambda: naive_log_marginal(h, kp, K, grid, t_est), repeat=1)
-    ref = normalise(naive)
-    rows = [("naive broadcast", threads, t_naive, 0.0)]
+    # naive: on every 8th rotation (its cost is linear in the poses), compared on those rotations
+    sub = slice(None, None, 8)
+    torch.set_num_threads(1)
+    w_naive, c_naive, naive = best_of(lambda: naive_log_marginal(h, kp, K, grid[sub], t_est), repeat=1)
+    torch.set_num_threads(threads)
+    scale = len(grid) / len(grid[sub])
+    w_naive, c_naive = w_naive * scale, c_naive * scale
+
+    def err(ll):  # the same normalisation on the same rotations
+        return float((normalise(ll[sub]) - normalise(naive)).abs().max())
+
+    rows = [("naive broadcast", 1, w_naive, c_naive, 0.0)]
 
     def engine(compile_):
         return lambda: grid_log_likelihood(h, kp, grid, t_est, K, STEPS, EXTENT, compile=compile_)
@@ -139,42 +150,49 @@ def main():
     t0 = time.perf_counter()
     first = engine(True)()
     t_compile = time.perf_counter() - t0
+    results = {}
     for compile_ in (False, True):
         for n_threads in sorted({threads, 1}, reverse=True):
             torch.set_num_threads(n_threads)
-            t, ll = best_of(engine(compile_))
-            rows.append((f"engine {'compiled' if compile_ else 'eager'}", n_threads, t,
-                         float((normalise(ll) - ref).abs().max())))
+            w, c, results[compile_] = best_of(engine(compile_))
+            name = f"engine {'compiled' if compile_ else 'eager'}"
+            rows.append((name, n_threads, w, c, err(results[compile_])))
     torch.set_num_threads(threads)
-    print(f"torch.compile: first call (compile + run) {t_compile:.1f} s; "
-          f"compiled vs naive max |d log p| {float((normalise(first) - ref).abs().max()):.2e}")
-    print(f"\n{'path':<18}{'threads':>8}{'time':>10}{'M poses/s':>11}{'x naive':>9}{'max |d log p|':>15}")
-    for name, n_threads, t, err in rows:
-        print(f"{name:<18}{n_threads:>8}{t * 1e3:>8.0f}ms{poses / t / 1e6:>11.1f}{t_naive / t:>9.1f}{err:>15.1e}")
+    d_eager = float((results[True] - results[False]).abs().max())
+    print(f"torch.compile: first call (compile + run) {t_compile:.1f} s; compiled vs eager max |d log L| "
+          f"{d_eager:.1e}; first compiled result vs naive {err(first):.1e}")
+    print("naive: timed on every 8th rotation with 1 thread, scaled to the whole grid")
+    print(f"\n{'path':<17}{'threads':>8}{'wall':>9}{'cpu':>9}{'M poses/s':>11}{'x naive':>9}{'(cpu)':>7}"
+          f"{'max|d log p|':>14}")
+    for name, n_threads, w, c, e in rows:
+        print(f"{name:<17}{n_threads:>8}{w * 1e3:>7.0f}ms{c * 1e3:>7.0f}ms{poses / w / 1e6:>11.1f}"
+              f"{w_naive / w:>9.1f}{c_naive / c:>7.1f}{e:>14.1e}")
+    print("(wall: best of 3; cpu: the process's CPU time, less sensitive to other jobs on the machine; "
+          "x naive: ratio of wall times, (cpu): of CPU times)")
 
     if args.quick:
         return
     # recursion 5 dense: time and peak memory beyond what the process held before
-    torch.set_num_threads(threads)
     can_reset = reset_peak_rss()
     base = rss_mb()
-    t0 = time.perf_counter()
-    dense = rotation_distribution(h, kp, K, t_est, recursion=5)
-    t_dense = time.perf_counter() - t0
+    w, c, dense = best_of(lambda: rotation_distribution(h, kp, K, t_est, recursion=5), repeat=1)
     extra = peak_rss_mb() - base if can_reset else float("nan")
     grid5_mb = so3.grid_size(5) * 9 * 4 / 2**20
-    print(f"\nrecursion 5 dense ({so3.grid_size(5) * STEPS**2 / 1e6:.0f} M poses, compiled): {t_dense:.2f} s "
-          f"(grid built in the same call), peak extra memory {extra:.0f} MB (of which the cached float32 "
-          f"grid {grid5_mb:.0f} MB)")
-    t, dense = best_of(lambda: rotation_distribution(h, kp, K, t_est, recursion=5), repeat=1)
-    print(f"recursion 5 dense again (grid cached): {t:.2f} s")
-    for coarse, keep in [(3, None), (3, 1024)]:
-        t, fine = best_of(lambda: refined_rotation_distribution(h, kp, K, t_est, recursion=5, coarse_recursion=coarse,
-                                                                keep=keep), repeat=2)
-        d_ll = float(fine.log_likelihood(R_true)) - float(dense.log_likelihood(R_true))
-        print(f"refined 3 -> 5 (keep {keep or 'default 4608'}): {t:.2f} s, {len(fine)} cells; log-likelihood "
-              f"at the truth {float(fine.log_likelihood(R_true)):.3f} vs dense "
-              f"{float(dense.log_likelihood(R_true)):.3f} (diff {d_ll:+.4f} nats; uniform {LOG_UNIFORM:.2f})")
+    print(f"\nrecursion 5 dense ({so3.grid_size(5) * STEPS**2 / 1e6:.0f} M poses, compiled, "
+          f"{threads} threads): wall {w:.2f} s, cpu {c:.2f} s (grid built in the call); "
+          f"peak extra memory {extra:.0f} MB (the cached float32 grid is {grid5_mb:.0f} MB of it)")
+    w, c, dense = best_of(lambda: rotation_distribution(h, kp, K, t_est, recursion=5), repeat=1)
+    print(f"recursion 5 dense again (grid cached): wall {w:.2f} s, cpu {c:.2f} s")
+    truth = float(dense.log_likelihood(R_true))
+    for keep in (None, 1024):
+        def refine(keep=keep):
+            return refined_rotation_distribution(h, kp, K, t_est, recursion=5, coarse_recursion=3, keep=keep)
+
+        w, c, fine = best_of(refine, repeat=2)
+        got = float(fine.log_likelihood(R_true))
+        print(f"refined 3 -> 5 (keep {keep or 'default 4608'}): wall {w:.2f} s, cpu {c:.2f} s, "
+              f"{len(fine)} cells; log-likelihood of the truth {got:.3f} vs dense {truth:.3f} "
+              f"({got - truth:+.4f} nats; uniform {LOG_UNIFORM:.2f})")
 
 
 if __name__ == "__main__":

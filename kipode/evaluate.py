@@ -437,7 +437,7 @@ class EvaluationResult:
 
 def rotation_distribution_for(case: EvalCase, recursion: int, approx="coupled", *,
                               dense_max: int = DENSE_MAX_RECURSION, coarse_recursion: int | None = None,
-                              true_position: bool = False):
+                              true_position: bool = False, translation_steps: int = 11):
     """The rotation distribution of one case: dense up to ``dense_max``, coarse-to-fine above.
 
     Args:
@@ -449,6 +449,7 @@ def rotation_distribution_for(case: EvalCase, recursion: int, approx="coupled", 
             at most ``recursion - 1``).
         true_position: centre the translation grid on the true position instead of the estimate
             (the paper's recursion study uses the ground-truth position).
+        translation_steps: translation grid points per image axis over 10 mm (the paper: 11).
 
     Returns:
         A ``RotationDistribution``.
@@ -460,10 +461,11 @@ def rotation_distribution_for(case: EvalCase, recursion: int, approx="coupled", 
     t_centre = case.t if true_position else case.t_est
     if recursion <= dense_max:
         return rotation_distribution(case.log_heatmaps, case.keypoints, case.K, t_centre,
-                                     recursion=recursion, approx=approx)
+                                     recursion=recursion, approx=approx, translation_steps=translation_steps)
     coarse = min(dense_max if coarse_recursion is None else coarse_recursion, recursion - 1)
     return refined_rotation_distribution(case.log_heatmaps, case.keypoints, case.K, t_centre,
-                                         recursion=recursion, coarse_recursion=coarse, approx=approx)
+                                         recursion=recursion, coarse_recursion=coarse, approx=approx,
+                                         translation_steps=translation_steps)
 
 
 def _has_symmetry(S: torch.Tensor | None) -> bool:
@@ -479,6 +481,7 @@ def evaluate_cases(
     seed: int = 0,
     dense_max: int = DENSE_MAX_RECURSION,
     true_position: bool = False,
+    translation_steps: int = 11,
     progress: bool = True,
 ) -> EvaluationResult:
     """Run the paper's metric, calibration and the symmetric reading over cases.
@@ -496,6 +499,7 @@ def evaluate_cases(
         seed: seed of the tie-breaking draws.
         dense_max: highest level computed densely.
         true_position: centre the translation grid on the true position.
+        translation_steps: translation grid points per image axis (the paper: 11).
         progress: show a tqdm bar.
 
     Returns:
@@ -513,7 +517,7 @@ def evaluate_cases(
                disable=not progress, unit="img", file=sys.stderr)
     for case in bar:
         dist = rotation_distribution_for(case, recursion, approx, dense_max=dense_max,
-                                         true_position=true_position)
+                                         true_position=true_position, translation_steps=translation_steps)
         R = as_tensor(case.R, "R").to(dist.grid.dtype)
         o = result.objects.setdefault(case.name, ObjectResult(case.name))
         o.log_likelihoods.append(float(dist.log_likelihood(R)))
@@ -533,6 +537,7 @@ def calibration_by_method(
     recursion: int = 3,
     levels: Sequence[float] = DEFAULT_LEVELS,
     seed: int = 0,
+    translation_steps: int = 11,
     progress: bool = True,
 ) -> dict[str, dict[float, float]]:
     """Coverage at each credible level for several approximations (the reliability diagram's data).
@@ -544,6 +549,7 @@ def calibration_by_method(
         recursion: HEALPix level.
         levels: credible levels.
         seed: seed of the tie-breaking draws (the same for each method).
+        translation_steps: translation grid points per image axis (the paper: 11).
         progress: show tqdm bars.
 
     Returns:
@@ -552,7 +558,7 @@ def calibration_by_method(
     out: dict[str, dict[float, float]] = {}
     for m in methods:
         res = evaluate_cases(cases, recursion=recursion, approx=m, levels=levels, seed=seed,
-                             progress=progress)
+                             translation_steps=translation_steps, progress=progress)
         out[approx_label(m)] = res.coverage()
     return out
 
@@ -583,6 +589,7 @@ def recursion_sweep(
     approx="coupled",
     dense_max: int = DENSE_MAX_RECURSION,
     true_position: bool = True,
+    translation_steps: int = 11,
     progress: bool = True,
 ) -> RecursionSweep:
     """meanLL over recursions, dense up to ``dense_max`` and coarse-to-fine above.
@@ -597,6 +604,7 @@ def recursion_sweep(
         approx: the approximation.
         dense_max: highest level computed densely.
         true_position: centre the translation grid on the true position.
+        translation_steps: translation grid points per image axis (the paper: 11).
         progress: show tqdm bars.
 
     Returns:
@@ -608,7 +616,8 @@ def recursion_sweep(
     means, per_object, secs = [], {}, []
     for r in rs:
         res = evaluate_cases(cases, recursion=r, approx=approx, dense_max=dense_max,
-                             true_position=true_position, progress=progress)
+                             true_position=true_position, translation_steps=translation_steps,
+                             progress=progress)
         means.append(res.mean_ll)
         secs.append(res.seconds)
         for name, v in res.per_object_mean_ll().items():
@@ -906,6 +915,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--approx", default="coupled",
                         help="'coupled' (Eq. 6), 'independent' (Eq. 4) or a number tau "
                              "(default: %(default)s)")
+    parser.add_argument("--translation-steps", type=int, default=11,
+                        help="translation grid points per image axis over 10 mm (default: %(default)s, "
+                             "the paper's 11 x 11)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON here")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return parser
@@ -963,7 +975,8 @@ def run_cli(args: argparse.Namespace) -> int:
                        oracle_sigma=args.oracle if args.oracle is not None else 1.0,
                        names=_names_from_meta(meta), progress=progress)
     t_heat = time.perf_counter() - t1
-    result = evaluate_cases(cases, recursion=args.recursion, approx=approx, seed=args.seed, progress=progress)
+    result = evaluate_cases(cases, recursion=args.recursion, approx=approx, seed=args.seed,
+                            translation_steps=args.translation_steps, progress=progress)
     print(f"kipode evaluate: {source} on {root} ({args.split}), seed {args.seed}")
     print(result.table())
     print(f"time: data {t_data:.1f} s, crops + heatmaps {t_heat:.1f} s, distributions {result.seconds:.1f} s "

@@ -30,8 +30,12 @@ returns ``log sum_t exp(log p(R, t))``, the rotation marginal before normalisati
 offsets change neither the depth ``Z`` nor mix the axes, ``u`` depends only on ``dx`` and ``v``
 only on ``dy``: the projection and index arithmetic is done for ``T + T`` values per rotation and
 keypoint instead of ``T * T``, and only the gathers and the reduction run over the full product.
-Rotations are processed in chunks (bounded memory); the chunk kernel can be compiled with
-``torch.compile`` (see :func:`grid_log_likelihood`), with the same kernel run eagerly as fallback.
+Rotations are processed in chunks (bounded memory), in two stages: indices and weights
+``(m, T, N)``, then gathers, interpolation and the reductions over ``(m, T, T, N)``. The second
+stage is written twice, the same maths for two runtimes: few large ops for eager PyTorch, plain
+pointwise ops that ``torch.compile`` (inductor, C++ on the CPU) fuses into one loop nest. The
+compiled path is built once per process and falls back to the eager one if compiling fails
+(see :func:`grid_log_likelihood`).
 """
 
 from __future__ import annotations
@@ -403,13 +407,12 @@ def translation_grid(t_est, steps: int = 11, extent: float = 0.010) -> torch.Ten
     return t_est + d
 
 
-def _grid_kernel(R, kp, t0, off, fx, fy, cx, cy, t00, t01, t10, t11, inv_tau, r: int, bilinear: bool):
-    """``log sum_{k,l} exp(L(R, t0 + (off_k, off_l, 0)))`` for a chunk of rotations ``R (m, 3, 3)``.
+def _grid_indices(R, kp, t0, off, fx, fy, cx, cy, r: int, bilinear: bool):
+    """Stage 1 of a chunk ``R (m, 3, 3)``: row and column indices and weights, each ``(m, T, N)``.
 
-    ``u`` depends on ``off_k`` only and ``v`` on ``off_l`` only: projections, indices and weights
-    are (m, T, N) each; only the gathers, the interpolation and the sum over keypoints run over
-    (m, T_y, T_x, N), keypoints last so that the compiled kernel vectorises over them. Runs
-    eagerly or under ``torch.compile`` (all scalars are 0-d tensors, so values never recompile).
+    ``u`` depends on the x offset only and ``v`` on the y offset only, so this is ``T + T`` values
+    per rotation and keypoint, not ``T * T``. ``rows`` already holds the channel's offset into the
+    flat tables (``n * (r + 1)**2 + iv * (r + 1)``); ``cols`` is ``iu``.
     """
     X = torch.einsum("mij,nj->mni", R, kp) + t0  # (m, N, 3)
     iz = 1.0 / X[..., 2]  # depth is checked positive before the kernel runs
@@ -417,27 +420,66 @@ def _grid_kernel(R, kp, t0, off, fx, fy, cx, cy, t00, t01, t10, t11, inv_tau, r:
     v = (fy * X[..., 1] * iz + cy)[:, None, :] + (fy * iz)[:, None, :] * off[:, None]  # (m, T_y, N)
     iu, iv, wu, wv = _pixel_index(u, v, r, bilinear)
     base = torch.arange(kp.shape[0], device=R.device, dtype=torch.int32) * (r + 1) ** 2  # (N,)
-    idx = (base + iv * (r + 1))[:, :, None, :] + iu[:, None, :, :]  # (m, T_y, T_x, N)
-    if bilinear:
-        val = _read((t00, t01, t10, t11), idx, wu[:, None, :, :], wv[:, :, None, :])
-    else:
+    return base + iv * (r + 1), iu, wu, wv
+
+
+def _reduce_eager(rows, cols, wu, wv, t00, t01, t10, t11, inv_tau):
+    """Stage 2, for the eager runtime (few big ops: ``index_select``, ``lerp``): ``(m,)``.
+
+    Gathers ``(m, T_y, T_x, N)`` keypoints last, sums the keypoints (Eq. 6 / Eq. 4 / tau) and
+    log-sum-exps the ``T_y * T_x`` translations.
+    """
+    idx = rows[:, :, None, :] + cols[:, None, :, :]  # (m, T_y, T_x, N)
+    if wu is None:
         val = _read((t00,), idx, None, None)
-    L = val.sum(-1) * inv_tau  # (m, T_y, T_x): Eq. 6 / Eq. 4 / tau
-    return torch.logsumexp(L.flatten(1), -1)  # (m,)
+    else:
+        val = _read((t00, t01, t10, t11), idx, wu[:, None, :, :], wv[:, :, None, :])
+    L = val.sum(-1) * inv_tau  # (m, T_y, T_x)
+    return torch.logsumexp(L.flatten(1), -1)
+
+
+def _reduce_fused(rows, cols, wu, wv, t00, t01, t10, t11, inv_tau):
+    """Stage 2, written for inductor (the same maths as :func:`_reduce_eager`): ``(m,)``.
+
+    Plain indexing and ``a + w * (b - a)`` lower to one loop nest over ``(m, T_y, T_x)`` with the
+    keypoints as a vector lane; the four tables are strided views of one ``(P, 4)`` array, so a
+    pixel's corners share a cache line.
+    """
+    idx = rows[:, :, None, :] + cols[:, None, :, :]  # (m, T_y, T_x, N)
+    if wu is None:
+        val = t00[idx]
+    else:
+        wu, wv = wu[:, None, :, :], wv[:, :, None, :]
+        a, b, c, d = t00[idx], t01[idx], t10[idx], t11[idx]
+        top = a + wu * (b - a)
+        bottom = c + wu * (d - c)
+        val = top + wv * (bottom - top)
+    L = val.sum(-1) * inv_tau  # (m, T_y, T_x)
+    return torch.logsumexp(L.flatten(1), -1)
+
+
+def _eager_chunk(Rc, geo, tables, inv_tau, r, bilinear):
+    return _reduce_eager(*_grid_indices(Rc, *geo, r, bilinear), *tables, inv_tau)
 
 
 _COMPILED: dict = {}
 _COMPILE_FAILED: set = set()
 
 
-def _compiled_kernel(device_type: str):
-    """``torch.compile`` of :func:`_grid_kernel`, built once per device type; None if unavailable."""
+def _compiled_chunk(device_type: str):
+    """The two stages under ``torch.compile``, built once per device type; ``None`` after a failure."""
     if device_type in _COMPILE_FAILED:
         return None
     if device_type not in _COMPILED:
-        # indices are in range by construction (clamped, the floor row/column): skip inductor's checks
-        _COMPILED[device_type] = torch.compile(_grid_kernel, dynamic=False, fullgraph=True,
-                                               options={"assert_indirect_indexing": False})
+        # indices are in range by construction (clamped; the floor row and column): no index asserts
+        opts = {"assert_indirect_indexing": False}
+        stage1 = torch.compile(_grid_indices, dynamic=False, fullgraph=True, options=opts)
+        stage2 = torch.compile(_reduce_fused, dynamic=False, fullgraph=True, options=opts)
+
+        def chunk(Rc, geo, tables, inv_tau, r, bilinear):
+            return stage2(*stage1(Rc, *geo, r, bilinear), *tables, inv_tau)
+
+        _COMPILED[device_type] = chunk
     return _COMPILED[device_type]
 
 
@@ -481,7 +523,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         approx: ``"coupled"``, ``"independent"`` or a float tau.
         interpolation: ``"bilinear"`` or ``"nearest"``.
         chunk_size: rotations per chunk (default: about 2 M look-ups a chunk).
-        compile: run the chunk kernel under ``torch.compile`` (True), eagerly (False), or decide
+        compile: run the chunk kernels under ``torch.compile`` (True), eagerly (False), or decide
             (None): the environment variable ``KIPODE_COMPILE`` (1 or 0) if set, else compile for
             calls of at least 4 M poses outside quick mode. The first compiled call of a process
             compiles (tens of seconds; inductor caches on disk); if compiling fails, a warning is
@@ -528,41 +570,36 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         return _unflatten(torch.cat(out), batch)
 
     tables, _ = _prepare(h, dtype)
-    scalars = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], torch.tensor(1.0 / tau, dtype=dtype, device=h.device)]
-    kernel = _grid_kernel
-    if _use_compile(compile, B * T * T):
-        kernel = _compiled_kernel(h.device.type) or _grid_kernel
+    geo = (kp, t_est, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2])  # 0-d tensors: new values never recompile
+    inv_tau = torch.tensor(1.0 / tau, dtype=dtype, device=h.device)
+    bilinear = interpolation == "bilinear"
+    chunk = _compiled_chunk(h.device.type) if _use_compile(compile, B * T * T) else None
     m = chunk_size
-    if m is None:  # look-ups per chunk: ~0.5 M eager (cache), ~2 M compiled (fewer calls)
-        m = max(1, (1 << (19 if kernel is _grid_kernel else 21)) // (n * T * T))
+    if m is None:  # look-ups per chunk: ~0.5 M eager (cache-friendly), ~2 M compiled (fewer calls)
+        m = max(1, (1 << (19 if chunk is None else 21)) // (n * T * T))
     if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
         raise ValueError(f"chunk_size: must be a positive int, got {chunk_size!r}")
-    m = int(m) if kernel is not _grid_kernel else int(min(m, B))  # compiled: one static chunk shape
-    if kernel is not _grid_kernel:
-        # one (P, 4) table seen through 4 strided views: the compiled gather of a pixel's four
-        # corners then touches a single cache line (eager index_select prefers contiguous tables)
-        t4 = torch.stack(tables, -1)
+    m = int(m) if chunk is not None else int(min(m, B))  # compiled: one static chunk shape
+    if chunk is not None:
+        t4 = torch.stack(tables, -1)  # (P, 4): the compiled gather reads a pixel's corners from one line
         tables = tuple(t4[:, c] for c in range(4))
-    args = (kp, t_est, off, *scalars[:4], *tables, scalars[4], r, interpolation == "bilinear")
     out = torch.empty(B, dtype=dtype, device=h.device)
     with torch.no_grad():
         for b0 in range(0, B, m):
             Rc = Rf[b0:b0 + m]
             k = Rc.shape[0]
-            if k < m:  # pad the last chunk: a compiled kernel keeps one static shape
+            if chunk is None:
+                out[b0:b0 + k] = _eager_chunk(Rc, geo, tables, inv_tau, r, bilinear)
+                continue
+            if k < m:  # pad the last chunk: the compiled kernels keep one static shape
                 Rc = torch.cat([Rc, Rc[:1].expand(m - k, 3, 3)])
-            out[b0:b0 + k] = _run(kernel, Rc, args, h.device.type)[:k]
+            try:
+                out[b0:b0 + k] = chunk(Rc, geo, tables, inv_tau, r, bilinear)[:k]
+            except Exception as err:  # noqa: BLE001 - any compiler failure: the eager kernels, same maths
+                _COMPILE_FAILED.add(h.device.type)
+                _COMPILED.pop(h.device.type, None)
+                warnings.warn(f"torch.compile of the likelihood kernel failed ({type(err).__name__}: {err}); "
+                              "using the eager kernel", RuntimeWarning, stacklevel=2)
+                return grid_log_likelihood(h, kp, R, t_est, K, translation_steps, translation_extent, tau,
+                                           interpolation, chunk_size=chunk_size, compile=False)
     return _unflatten(out, batch)
-
-
-def _run(kernel, Rc, args, device_type):
-    if kernel is _grid_kernel or device_type in _COMPILE_FAILED:
-        return _grid_kernel(Rc, *args)
-    try:
-        return kernel(Rc, *args)
-    except Exception as err:  # noqa: BLE001 - any compiler failure falls back to the same eager kernel
-        _COMPILE_FAILED.add(device_type)
-        _COMPILED.pop(device_type, None)
-        warnings.warn(f"torch.compile of the likelihood kernel failed ({type(err).__name__}: {err}); "
-                      "using the eager kernel", RuntimeWarning, stacklevel=3)
-        return _grid_kernel(Rc, *args)

@@ -107,6 +107,8 @@ class TrainConfig:
             the last 5 % of the training images' crops are held out).
         cache_gb: keep up to this many GB of decoded training images in memory.
         plot: draw ``loss_curve.png`` (at the end, and at epoch ends at most once a minute).
+        progress: show tqdm progress bars (training steps, writing the synthetic data); the log
+            lines are printed either way.
     """
 
     dataset: str = "synthetic"
@@ -141,6 +143,7 @@ class TrainConfig:
     val_split: str = "val"
     cache_gb: float = 4.0
     plot: bool = True
+    progress: bool = True
     extra: dict = field(default_factory=dict)
 
     def check(self) -> TrainConfig:
@@ -317,13 +320,13 @@ def plot_history(history: dict, path: str | Path, *, title: str = "kipode U-Net 
     Returns:
         ``path``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    # A bare Figure draws with its own Agg canvas: no pyplot, so the backend of a notebook
+    # (inline) or GUI session is left alone and no figure lingers in pyplot's registry.
+    from matplotlib.figure import Figure
 
     path = Path(path)
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6), dpi=90)
+    fig = Figure(figsize=(10, 3.6), dpi=90)
+    ax = fig.subplots(1, 2)
     tr = history.get("train", [])
     if tr:
         s = np.array([r["step"] for r in tr])
@@ -355,7 +358,6 @@ def plot_history(history: dict, path: str | Path, *, title: str = "kipode U-Net 
     fig.tight_layout()
     tmp = path.with_name(f".{path.stem}.tmp.png")
     fig.savefig(tmp)
-    plt.close(fig)
     os.replace(tmp, path)
     return path
 
@@ -491,7 +493,8 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     seconds_before = float(history.get("seconds", 0.0))
     imgs_timed, time_timed = 0, 0.0
     bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", dynamic_ncols=True,
-               mininterval=1.0 if sys.stderr.isatty() else 60.0, file=sys.stderr)
+               mininterval=1.0 if sys.stderr.isatty() else 60.0, file=sys.stderr,
+               disable=not config.progress)
     running, running_n = 0.0, 0
     try:
         while step < total_steps:
@@ -658,10 +661,12 @@ def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
             return max(1, math.ceil(per_object * len(objs) / mean_per_image))
 
         write_dataset(root, objs, split="train", n_images=n_images(config.images_per_object),
-                      seed=config.seed + TRAIN_SEED_OFFSET, objects_per_image=per_image)
+                      seed=config.seed + TRAIN_SEED_OFFSET, objects_per_image=per_image,
+                      progress=config.progress)
         if config.val_images_per_object:
             write_dataset(root, objs, split="val", n_images=n_images(config.val_images_per_object),
-                          seed=config.seed + VAL_SEED_OFFSET, objects_per_image=per_image)
+                          seed=config.seed + VAL_SEED_OFFSET, objects_per_image=per_image,
+                          progress=config.progress)
         log(f"synthetic data ready in {root} ({time.perf_counter() - t0:.1f} s)")
         train_records = BopDataset(root, split="train")
         val_records = BopDataset(root, split="val") if config.val_images_per_object else []
@@ -718,7 +723,8 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     config.check()
     if config.quick or quick_mode():
         config = dataclasses.replace(quick_config(), **{k: getattr(config, k) for k in
-                                                        ("out", "seed", "device", "resume", "dataset")})
+                                                        ("out", "seed", "device", "resume", "dataset",
+                                                         "plot", "progress")})
     log = log or (lambda s: tqdm.write(s, file=sys.stderr))
     if config.threads:
         torch.set_num_threads(config.threads)

@@ -91,6 +91,7 @@ class PoseExplorer:
             objects' furthest-point keypoints.
         oracle_sigma: width in pixels of the oracle heatmaps.
         channels: the keypoints whose heatmaps are drawn.
+        translation_steps: translation grid points per image axis over 10 mm (the paper: 11).
 
     Attributes:
         widget: the ``ipywidgets.VBox`` (displayed by ``_ipython_display_``).
@@ -101,15 +102,18 @@ class PoseExplorer:
         error_html: ``ipywidgets.HTML``, empty unless the last update failed.
         state: the numbers of the last successful update (a dict).
 
-    Example:
-        >>> ex = PoseExplorer(records=my_crops)          # doctest: +SKIP
-        >>> ex.rx.value = 20.0                           # doctest: +SKIP
-        >>> ex.state["log_likelihood"]                   # doctest: +SKIP
+    Example (in a notebook; the last line displays it)::
+
+        from kipode.checkpoint import load_model
+        explorer = PoseExplorer(*load_model(), seed=1)   # the shipped model; PoseExplorer() for the oracle
+        explorer.rx.value = 20.0                         # what dragging the slider does
+        explorer.state["log_likelihood"], explorer.state["log_density"]
+        explorer
     """
 
     def __init__(self, model=None, meta=None, *, records=None, seed: int = 0, recursion: int = 2,
                  images_per_object: int = 3, keypoints: Mapping[int, torch.Tensor] | None = None,
-                 oracle_sigma: float = 1.5, channels: Sequence[int] = (0, 1, 2)):
+                 oracle_sigma: float = 1.5, channels: Sequence[int] = (0, 1, 2), translation_steps: int = 11):
         from kipode.evaluate import _keypoints_from_meta, _names_from_meta, default_keypoints
 
         if not isinstance(recursion, int) or not 1 <= recursion <= 4:
@@ -117,6 +121,7 @@ class PoseExplorer:
         self.model, self.meta, self.seed = model, meta, int(seed)
         self.oracle_sigma = float(oracle_sigma)
         self.channels = tuple(channels)
+        self.translation_steps = int(translation_steps)
         if keypoints is None:
             keypoints = _keypoints_from_meta(meta) if meta is not None else default_keypoints()
         self.keypoints = {int(k): as_tensor(v, "keypoints").to(torch.float64) for k, v in keypoints.items()}
@@ -189,7 +194,7 @@ class PoseExplorer:
             self._dists[key] = rotation_distribution(
                 self._log_heatmaps(index), self.keypoints[int(item["obj_id"])],
                 as_tensor(item["K"], "K").double(), as_tensor(item["t_est"], "t_est").double(),
-                recursion=recursion, approx=approx)
+                recursion=recursion, approx=approx, translation_steps=self.translation_steps)
         return self._dists[key]
 
     # ------------------------------------------------------------------ pictures

@@ -231,7 +231,7 @@ def _oracle_cases(n_per_object=3, sigma=1.5, seed=0):
 
 def test_evaluate_cases_json_schema_and_values():
     cases = _oracle_cases()
-    res = evaluate_cases(cases, recursion=1, progress=False)
+    res = evaluate_cases(cases, recursion=1, translation_steps=3, progress=False)
     js = res.to_json()
     assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
     assert js["recursion"] == 1 and js["uniform_ll"] == uniform_ll() and js["upper_bound"] == upper_bound(1)
@@ -248,7 +248,7 @@ def test_evaluate_cases_json_schema_and_values():
     from kipode.distribution import rotation_distribution
 
     c0 = cases[0]
-    d = rotation_distribution(c0.log_heatmaps, c0.keypoints, c0.K, c0.t_est, recursion=1)
+    d = rotation_distribution(c0.log_heatmaps, c0.keypoints, c0.K, c0.t_est, recursion=1, translation_steps=3)
     assert res.objects["a"].log_likelihoods[0] == pytest.approx(float(d.log_likelihood(c0.R)))
     assert res.objects["b"].symmetric_masses and not res.objects["a"].symmetric_masses
     assert all(s >= t - 1e-9 for s, t in zip(res.objects["b"].symmetric_masses, res.objects["b"].true_masses))
@@ -260,7 +260,7 @@ def test_uniform_heatmaps_evaluate_to_the_uniform_score():
     cases = _oracle_cases(2)
     for c in cases:
         c.log_heatmaps = torch.full_like(c.log_heatmaps, -math.log(R_CROP * R_CROP))
-    res = evaluate_cases(cases, recursion=1, progress=False)
+    res = evaluate_cases(cases, recursion=1, translation_steps=3, progress=False)
     assert res.mean_ll == pytest.approx(uniform_ll(), abs=1e-5)
     for o in res.objects.values():
         assert o.spread_deg == pytest.approx(math.degrees(math.pi / 2 + 2 / math.pi), abs=3.0)
@@ -290,7 +290,8 @@ def test_calibration_by_method_on_cases():
     from kipode.evaluate import calibration_by_method
 
     cases = _oracle_cases(1)
-    cov = calibration_by_method(cases, ("coupled", 4.0, "independent"), recursion=1, progress=False)
+    cov = calibration_by_method(cases, ("coupled", 4.0, "independent"), recursion=1, translation_steps=3,
+                                progress=False)
     assert list(cov) == ["coupled", "tau=4", "independent"]
     assert all(set(v) == {0.5, 0.9, 0.95} and all(0 <= f <= 1 for f in v.values()) for v in cov.values())
 
@@ -299,11 +300,12 @@ def test_recursion_sweep_dense_and_refined():
     from kipode.evaluate import recursion_sweep
 
     cases = _oracle_cases(1)
-    sw = recursion_sweep(cases, (0, 1), dense_max=0, progress=False)
+    sw = recursion_sweep(cases, (0, 1), dense_max=0, translation_steps=3, progress=False)
     assert sw.recursions == [0, 1] and sw.upper_bound == [upper_bound(0), upper_bound(1)]
-    dense0 = evaluate_cases(cases, recursion=0, true_position=True, progress=False).mean_ll
+    kw = dict(true_position=True, translation_steps=3, progress=False)
+    dense0 = evaluate_cases(cases, recursion=0, **kw).mean_ll
     assert sw.mean_ll[0] == pytest.approx(dense0)
-    dense1 = evaluate_cases(cases, recursion=1, true_position=True, progress=False).mean_ll
+    dense1 = evaluate_cases(cases, recursion=1, **kw).mean_ll
     assert abs(sw.mean_ll[1] - dense1) < 0.3  # coarse-to-fine close to dense
     assert all(m <= b for m, b in zip(sw.mean_ll, sw.upper_bound))
     assert set(sw.per_object) == {"a", "b"} and len(sw.seconds) == 2
@@ -320,7 +322,8 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
                   objects_per_image=(2, 2), progress=False, seed=3)
     out = tmp_path / "out.json"
     rc = main(["evaluate", "--oracle", "2", "--dataset", str(root), "--images-per-object", "2",
-               "--recursion", "1", "--seed", "1", "--json", str(out), "--no-progress"])
+               "--recursion", "1", "--seed", "1", "--translation-steps", "3", "--json", str(out),
+               "--no-progress"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "box" in printed and "clamp" in printed and "upper bound" in printed

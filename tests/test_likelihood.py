@@ -223,11 +223,29 @@ def test_compile_failure_falls_back_to_eager(monkeypatch):
     def broken(*args):
         raise RuntimeError("no compiler here")
 
-    monkeypatch.setattr(lk, "_compiled_kernel", lambda device_type: broken)
+    monkeypatch.setattr(lk, "_compiled_chunk", lambda device_type: broken)
     with pytest.warns(RuntimeWarning, match="eager"):
         got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=True)
     lk._COMPILE_FAILED.discard("cpu")
     torch.testing.assert_close(got, grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=False))
+
+
+@pytest.mark.parametrize("bilinear", [True, False])
+def test_fused_stage_equals_eager_stage(bilinear):
+    """The stage written for torch.compile computes what the eager stage does (checked eagerly)."""
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    tables, _ = lk._prepare(h, torch.float64)
+    R = so3.random_rotations(30, generator=GEN(12), dtype=torch.float64)
+    off = translation_offsets(5, 0.004, dtype=torch.float64)
+    K = K_CROP
+    t0 = T_OBJ + torch.tensor([0.0, 0.0, 0.2], dtype=torch.float64)  # some keypoints leave the crop
+    idx = lk._grid_indices(R, kp, t0, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2], R_CROP, bilinear)
+    inv_tau = torch.tensor(1 / 16, dtype=torch.float64)
+    t4 = torch.stack(tables, -1)
+    views = tuple(t4[:, c] for c in range(4))  # the layout the compiled path uses
+    fused = lk._reduce_fused(*idx, *views, inv_tau)
+    torch.testing.assert_close(fused, lk._reduce_eager(*idx, *tables, inv_tau))
 
 
 def test_compile_switch(monkeypatch):

@@ -31,7 +31,7 @@ def _items(n_per_object=2, obj_ids=(1, 2), seed=0):
 @pytest.fixture
 def explorer():
     items, kps = _items()
-    return PoseExplorer(records=items, keypoints=kps, recursion=1, channels=(0, 1))
+    return PoseExplorer(records=items, keypoints=kps, recursion=1, channels=(0, 1), translation_steps=3)
 
 
 def _number(ex) -> float:
