@@ -169,17 +169,22 @@ def main():
               f"{w_naive / w:>9.1f}{c_naive / c:>7.1f}{e:>14.1e}")
     print("(wall: best of 3; cpu: the process's CPU time, less sensitive to other jobs on the machine; "
           "x naive: ratio of wall times, (cpu): of CPU times)")
+    worst = max(max(e for *_, e in rows), d_eager, err(first))
+    if worst > 1e-4:
+        raise SystemExit(f"FAILED: the engine differs from the naive reference by {worst:.2e} > 1e-4")
 
     if args.quick:
         return
-    # recursion 5 dense: time and peak memory beyond what the process held before
+    # recursion 5: with the thread count that ran the compiled engine fastest above
+    best = min((w, n) for name, n, w, c, e in rows if name == "engine compiled")[1]
+    torch.set_num_threads(best)
     can_reset = reset_peak_rss()
     base = rss_mb()
     w, c, dense = best_of(lambda: rotation_distribution(h, kp, K, t_est, recursion=5), repeat=1)
     extra = peak_rss_mb() - base if can_reset else float("nan")
     grid5_mb = so3.grid_size(5) * 9 * 4 / 2**20
     print(f"\nrecursion 5 dense ({so3.grid_size(5) * STEPS**2 / 1e6:.0f} M poses, compiled, "
-          f"{threads} threads): wall {w:.2f} s, cpu {c:.2f} s (grid built in the call); "
+          f"{best} thread(s), the faster above): wall {w:.2f} s, cpu {c:.2f} s (grid built in the call); "
           f"peak extra memory {extra:.0f} MB (the cached float32 grid is {grid5_mb:.0f} MB of it)")
     w, c, dense = best_of(lambda: rotation_distribution(h, kp, K, t_est, recursion=5), repeat=1)
     print(f"recursion 5 dense again (grid cached): wall {w:.2f} s, cpu {c:.2f} s")

@@ -76,6 +76,9 @@ __all__ = [
     "make_cases",
     "evaluate_model",
     "synthetic_test_set",
+    "default_keypoints",
+    "TEST_SEED_OFFSET",
+    "DENSE_MAX_RECURSION",
     "add_cli_arguments",
     "run_cli",
 ]
@@ -706,10 +709,21 @@ def make_cases(
                 symmetries=symmetries.get(oid)))
         pending.clear()
 
-    total = None
-    if images_per_object is None and hasattr(dataset, "__len__"):
-        total = len(dataset)
-    bar = tqdm(dataset, desc="heatmaps" if model is not None else "oracle heatmaps", total=total,
+    source: Iterable = dataset
+    total = len(dataset) if hasattr(dataset, "__len__") else None
+    records = getattr(dataset, "records", None)
+    if images_per_object is not None and records is not None and hasattr(dataset, "__getitem__"):
+        # A crop dataset over BOP records: pick the items from the records' obj_ids first, so
+        # that only the crops kept are cut.
+        seen: dict[int, int] = {}
+        picked = []
+        for i, rec in enumerate(records):
+            oid = int(rec.obj_id)
+            if seen.get(oid, 0) < images_per_object:
+                seen[oid] = seen.get(oid, 0) + 1
+                picked.append(i)
+        source, total = (dataset[i] for i in picked), len(picked)
+    bar = tqdm(source, desc="heatmaps" if model is not None else "oracle heatmaps", total=total,
                disable=not progress, unit="img", file=sys.stderr)
     for item in bar:
         oid = int(_item_value(item, "obj_id"))
@@ -939,6 +953,11 @@ def run_cli(args: argparse.Namespace) -> int:
     _check_recursion(args.recursion)
     if args.images_per_object < 1:
         raise ValueError(f"--images-per-object: must be positive, got {args.images_per_object}")
+    if args.oracle is not None and args.checkpoint is not None:
+        raise ValueError("--oracle, --checkpoint: give one of them (the oracle needs no model)")
+    if args.oracle is not None and not args.oracle > 0:
+        raise ValueError(f"--oracle: the Gaussians' width must be a positive number of pixels, "
+                         f"got {args.oracle}")
     t0 = time.perf_counter()
     if args.oracle is not None:
         model, meta = None, None

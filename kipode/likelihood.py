@@ -115,6 +115,10 @@ def approx_tau(approx, n_keypoints: int) -> float:
     return tau
 
 
+def _is_positive_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= 1
+
+
 def _check_interpolation(interpolation) -> str:
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation: expected one of {INTERPOLATIONS}, got {interpolation!r}")
@@ -464,12 +468,25 @@ def _eager_chunk(Rc, geo, tables, inv_tau, r, bilinear):
 
 _COMPILED: dict = {}
 _COMPILE_FAILED: set = set()
+_COMPILED_SHAPES: set = set()
+# torch.compile specialises on shapes and dtypes; dynamo recompiles a function at most 8 times and
+# then runs it eagerly (the fused stage is slow eagerly), so beyond this many configurations the
+# eager kernels are used instead.
+_MAX_COMPILED_SHAPES = 6
 
 
-def _compiled_chunk(device_type: str):
-    """The two stages under ``torch.compile``, built once per device type; ``None`` after a failure."""
+def _compiled_chunk(device_type: str, shape_key=None):
+    """The two stages under ``torch.compile``, built once per device type.
+
+    ``None`` after a compiler failure, or when ``shape_key`` (the static shapes and dtype of a call)
+    would be one configuration too many.
+    """
     if device_type in _COMPILE_FAILED:
         return None
+    if shape_key is not None and shape_key not in _COMPILED_SHAPES:
+        if len(_COMPILED_SHAPES) >= _MAX_COMPILED_SHAPES:
+            return None
+        _COMPILED_SHAPES.add(shape_key)
     if device_type not in _COMPILED:
         # indices are in range by construction (clamped; the floor row and column): no index asserts
         opts = {"assert_indirect_indexing": False}
@@ -541,6 +558,8 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         (-0.5754, -0.5754)
     """
     interpolation = _check_interpolation(interpolation)
+    if chunk_size is not None and not _is_positive_int(chunk_size):
+        raise ValueError(f"chunk_size: must be a positive int, got {chunk_size!r}")
     h = check_log_heatmaps(log_heatmaps)
     n, r = h.shape[0], h.shape[-1]
     tau = approx_tau(approx, n)
@@ -573,14 +592,14 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
     geo = (kp, t_est, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2])  # 0-d tensors: new values never recompile
     inv_tau = torch.tensor(1.0 / tau, dtype=dtype, device=h.device)
     bilinear = interpolation == "bilinear"
-    chunk = _compiled_chunk(h.device.type) if _use_compile(compile, B * T * T) else None
-    m = chunk_size
-    if m is None:  # look-ups per chunk: ~0.5 M eager (cache-friendly), ~2 M compiled (fewer calls)
-        m = max(1, (1 << (19 if chunk is None else 21)) // (n * T * T))
-    if isinstance(m, bool) or not isinstance(m, (int, np.integer)) or m < 1:
-        raise ValueError(f"chunk_size: must be a positive int, got {chunk_size!r}")
-    m = int(m) if chunk is not None else int(min(m, B))  # compiled: one static chunk shape
-    if chunk is not None:
+    chunk = None
+    if _use_compile(compile, B * T * T):
+        m = int(chunk_size) if chunk_size is not None else max(1, (1 << 21) // (n * T * T))  # ~2 M look-ups
+        chunk = _compiled_chunk(h.device.type, (h.device.type, dtype, n, r, T, m, bilinear))
+    if chunk is None:
+        m = int(chunk_size) if chunk_size is not None else max(1, (1 << 19) // (n * T * T))  # cache-friendly
+        m = min(m, B)
+    else:
         t4 = torch.stack(tables, -1)  # (P, 4): the compiled gather reads a pixel's corners from one line
         tables = tuple(t4[:, c] for c in range(4))
     out = torch.empty(B, dtype=dtype, device=h.device)

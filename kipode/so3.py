@@ -378,7 +378,9 @@ def nearest(grid_or_recursion, R) -> torch.Tensor:
     if flat.shape[0] == 0:
         return torch.zeros(batch, dtype=torch.long, device=R.device)
     if s is not None:
-        idx = _nearest_healpix(s, flat.detach().cpu().to(torch.float64).numpy())
+        Rn = flat.detach().cpu().to(torch.float64).numpy()
+        # 9 candidate frames per query: chunk so the temporaries stay ~50 MB
+        idx = np.concatenate([_nearest_healpix(s, Rn[i:i + (1 << 16)]) for i in range(0, len(Rn), 1 << 16)])
         idx = torch.from_numpy(idx).to(R.device)
     else:
         idx = _nearest_brute(grid.to(R.device), flat)

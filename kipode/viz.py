@@ -217,8 +217,8 @@ def plot_so3_distribution(
     *,
     rotation_query=None,
     encoding: str = "alpha",
-    threshold: float = 1e-3,
-    max_points: int = 60000,
+    threshold: float = 1e-2,
+    max_points: int = 40000,
     marker_size: float | None = None,
     show_colorwheel: bool = True,
     title: str | None = None,
@@ -377,7 +377,7 @@ def plot_reliability(
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("credible level")
     ax.set_ylabel("coverage (fraction of truths inside)")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=6, loc="upper left")  # the usual levels (0.5+) leave it free
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()

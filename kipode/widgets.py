@@ -37,6 +37,7 @@ import logging
 import math
 import time
 import traceback
+from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 
 import ipywidgets as W
@@ -138,7 +139,7 @@ class PoseExplorer:
         self._heatmaps: dict[int, torch.Tensor] = {}
         self._dists: dict[tuple, object] = {}
         self._heat_fig = None  # (index, Figure, markers) of the shown image
-        self._moll_fig = None  # ((index, approx, recursion), Figure, marker) of the shown distribution
+        self._moll_figs: OrderedDict = OrderedDict()  # (index, approx, recursion) -> (Figure, marker)
         self.state: dict = {}
         self._suspended = False
         self._build_widgets(recursion)
@@ -198,8 +199,8 @@ class PoseExplorer:
         return self._dists[key]
 
     # ------------------------------------------------------------------ pictures
-    # The figure of the shown image (and of the shown distribution) is kept: an update that only
-    # turns the pose moves the markers and redraws, instead of building the axes again.
+    # The figure of the shown image (and of the last few distributions) is kept: an update that
+    # only turns the pose moves the markers and redraws, instead of building the axes again.
 
     def _heatmap_png(self, idx, item, logh, kp3d, R_true, t_true, K, kp_pose) -> bytes:
         from matplotlib.figure import Figure
@@ -227,14 +228,17 @@ class PoseExplorer:
 
         from kipode.viz import mollweide_coordinates, plot_so3_distribution
 
-        if self._moll_fig is None or self._moll_fig[0] != key:
+        if key not in self._moll_figs:
             fig = Figure(figsize=(5.6, 3.1), dpi=72)
             ax = fig.add_subplot(111, projection="mollweide")
             plot_so3_distribution(dist.grid, dist.mass, rotation_true=R_true, ax=ax,
                                   title=f"p(R | I), recursion {key[2]}, {label}")
             query = ax.scatter([0.0], [0.0], s=70, marker="x", c="black", linewidths=1.6, zorder=5)
-            self._moll_fig = (key, fig, query)
-        _, fig, query = self._moll_fig
+            self._moll_figs[key] = (fig, query)
+            while len(self._moll_figs) > 4:  # keep the last few: switching back and forth is instant
+                self._moll_figs.popitem(last=False)
+        self._moll_figs.move_to_end(key)
+        fig, query = self._moll_figs[key]
         lon, lat, _ = mollweide_coordinates(R)
         query.set_offsets([[float(lon), float(lat)]])
         return _png(fig)

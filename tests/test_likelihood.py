@@ -223,7 +223,7 @@ def test_compile_failure_falls_back_to_eager(monkeypatch):
     def broken(*args):
         raise RuntimeError("no compiler here")
 
-    monkeypatch.setattr(lk, "_compiled_chunk", lambda device_type: broken)
+    monkeypatch.setattr(lk, "_compiled_chunk", lambda device_type, key=None: broken)
     with pytest.warns(RuntimeWarning, match="eager"):
         got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=True)
     lk._COMPILE_FAILED.discard("cpu")

@@ -138,3 +138,22 @@ def test_bad_arguments():
         PoseExplorer(records=items, keypoints={7: kps[1]})
     with pytest.raises(ValueError, match="records"):
         PoseExplorer(records=[], keypoints=kps)
+
+
+def test_explorer_crops_bop_records(tmp_path):
+    """BOP records are cropped with the evaluation protocol; keypoints default to the objects' own."""
+    from kipode.data.bop import BopDataset
+    from kipode.data.synthetic import write_dataset
+    from kipode.objects import make_object
+
+    write_dataset(tmp_path, [make_object("clamp")], split="test", n_images=2, width=160, height=120,
+                  K=[[266.7, 0, 79.5], [0, 266.9, 59.5], [0, 0, 1]], size_px=(50.0, 70.0),
+                  objects_per_image=(1, 1), progress=False, seed=2)
+    ex = PoseExplorer(records=BopDataset(tmp_path, split="test"), recursion=1, translation_steps=3)
+    assert [o for _, o in ex.object_dropdown.options] == [2] and ex.image_slider.max == 1
+    assert ex.state["object"] == "clamp" and ex.error_html.value == ""
+    item = ex.items[0]
+    assert item["image"].shape == (3, 64, 64)
+    # the oracle heatmaps peak at the true keypoints: the truth's per-keypoint values are near the top
+    peak = ex._log_heatmaps(0).flatten(1).max(-1).values
+    assert bool((ex.state["per_keypoint"] > peak.double() - 1.0).all())
