@@ -25,12 +25,16 @@ import math
 import os
 import time
 
-import torch
+# Idle OpenMP threads sleep instead of spinning (as `make test` sets it): on a shared 2-core machine
+# spinning threads made every parallel op many times slower. Must be set before torch starts OpenMP.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from kipode import so3
-from kipode.camera import project, transform_points
-from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rotation_distribution
-from kipode.likelihood import MIN_LOG_PROB, grid_log_likelihood, translation_grid
+import torch  # noqa: E402
+
+from kipode import so3  # noqa: E402
+from kipode.camera import project, transform_points  # noqa: E402
+from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rotation_distribution  # noqa: E402
+from kipode.likelihood import MIN_LOG_PROB, grid_log_likelihood, translation_grid  # noqa: E402
 
 N, R_PX, STEPS, EXTENT = 16, 128, 11, 0.010
 
@@ -123,7 +127,8 @@ def main():
     args = ap.parse_args()
     s = 2 if args.quick else 3
     threads = torch.get_num_threads()
-    print(f"torch {torch.__version__}, {threads} threads, {os.cpu_count()} CPUs, "
+    print(f"torch {torch.__version__}, {threads} threads, OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
+          f"{os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f} (the machine is shared: times vary)")
     h, kp, K, R_true, t_est = scene()
     grid = so3.healpix_grid(s)

@@ -33,9 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from kipode._checks import as_tensor, check_shape, flatten_batch_dims
+from kipode._checks import as_tensor, check_shape, flatten_batch_dims, unflatten_batch_dims
 from kipode.likelihood import check_log_heatmaps, grid_log_likelihood
-from kipode.so3 import _check_recursion, _unflatten, grid_rotations, grid_size, healpix_grid, nearest
+from kipode.so3 import _check_recursion, grid_rotations, grid_size, healpix_grid, nearest
 
 __all__ = [
     "LOG_UNIFORM",
@@ -217,7 +217,7 @@ class RotationDistribution:
             out = torch.where(hit, order[pos], out)
         if bool((out < 0).any()):  # cannot happen for a partition built by this module
             raise RuntimeError("RotationDistribution: the refined cells do not cover SO(3)")
-        return _unflatten(out, batch)
+        return unflatten_batch_dims(out, batch)
 
     def _cell_keys(self):
         if "keys" not in self._sorted:
@@ -263,7 +263,7 @@ class RotationDistribution:
         for m0 in range(0, G.shape[0], step):
             cos = ((Rq @ G[m0:m0 + step].T) - 1.0) / 2.0  # trace(R^T G) = 1 + 2 cos(angle)
             out += torch.acos(cos.clamp(-1.0, 1.0)) @ w[m0:m0 + step]  # clamp: rounding may leave [-1, 1]
-        return _unflatten(out.to(self.grid.dtype), batch)
+        return unflatten_batch_dims(out.to(self.grid.dtype), batch)
 
     def credible_mass(self, R) -> torch.Tensor:
         """The mass ``(*,)`` of all cells at least as probable (in density) as the cell holding ``R``.

@@ -53,10 +53,10 @@ from kipode._checks import (
     check_finite,
     check_shape,
     flatten_batch_dims,
+    unflatten_batch_dims,
 )
 from kipode._env import quick_mode
 from kipode.camera import check_intrinsics
-from kipode.so3 import _unflatten
 
 __all__ = [
     "MIN_LOG_PROB",
@@ -333,7 +333,7 @@ def per_keypoint_log_likelihood(log_heatmaps, keypoints, R, t, K, interpolation=
         u, v = _project_keypoints(kp, Rf[b0:b0 + chunk], tf[b0:b0 + chunk], K)
         out.append(_lookup(tables, r, u, v, interpolation))
     res = torch.cat(out) if out else torch.zeros(0, n, dtype=dtype, device=h.device)
-    return _unflatten(res, batch)
+    return unflatten_batch_dims(res, batch)
 
 
 def pose_log_likelihood(log_heatmaps, keypoints, R, t, K, approx="coupled",
@@ -586,7 +586,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         tg = translation_grid(t_est, translation_steps, translation_extent)
         out = [torch.logsumexp(pose_log_likelihood(h, kp, Rc[:, None], tg, K, tau, interpolation), -1)
                for Rc in Rf.split(max(1, (1 << 20) // (n * T * T)))]
-        return _unflatten(torch.cat(out), batch)
+        return unflatten_batch_dims(torch.cat(out), batch)
 
     tables, _ = _prepare(h, dtype)
     geo = (kp, t_est, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2])  # 0-d tensors: new values never recompile
@@ -621,4 +621,4 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
                               "using the eager kernel", RuntimeWarning, stacklevel=2)
                 return grid_log_likelihood(h, kp, R, t_est, K, translation_steps, translation_extent, tau,
                                            interpolation, chunk_size=chunk_size, compile=False)
-    return _unflatten(out, batch)
+    return unflatten_batch_dims(out, batch)

@@ -39,7 +39,7 @@ import numpy as np
 import roma
 import torch
 
-from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims
+from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims, unflatten_batch_dims
 
 __all__ = [
     "MAX_RECURSION",
@@ -64,12 +64,6 @@ __all__ = [
 #: The deepest recursion :func:`healpix_grid` builds (72 * 8**6 = 18.9 M rotations, 1.4 GB in float64).
 MAX_RECURSION = 6
 _BASE_TILTS = 6  # tilt bins at recursion 0; 12 pixels x 6 tilts = 72 cells
-
-
-def _unflatten(x: torch.Tensor, batch_shape) -> torch.Tensor:
-    """``(B, ...)`` back to ``(*batch_shape, ...)``; also for ``batch_shape == ()`` and 1-D ``x``
-    (``_checks.unflatten_batch_dims`` then calls ``reshape()`` without arguments)."""
-    return x.reshape(tuple(batch_shape) + tuple(x.shape[1:]))
 
 
 def _check_recursion(recursion, name: str = "recursion") -> int:
@@ -384,7 +378,7 @@ def nearest(grid_or_recursion, R) -> torch.Tensor:
         idx = torch.from_numpy(idx).to(R.device)
     else:
         idx = _nearest_brute(grid.to(R.device), flat)
-    return _unflatten(idx, batch)
+    return unflatten_batch_dims(idx, batch)
 
 
 # --------------------------------------------------------------------------- distances, sampling
