@@ -77,8 +77,8 @@ def coverage(credible_masses, levels: Sequence[float] = DEFAULT_LEVELS) -> dict[
         ValueError: for an empty input, values outside ``[0, 1]`` or NaN, or bad levels.
 
     Example:
-        >>> coverage(torch.linspace(0.0, 1.0, 101), levels=(0.5,))
-        {0.5: 0.504950...}
+        >>> round(coverage(torch.linspace(0.0, 1.0, 101), levels=(0.5,))[0.5], 4)  # 51 of 101
+        0.505
     """
     lv = check_levels(levels)
     c = as_tensor(credible_masses, "credible_masses").to(torch.float64).reshape(-1)

@@ -763,6 +763,7 @@ def evaluate_model(
     seed: int = 0,
     keypoints: Mapping[int, torch.Tensor] | None = None,
     oracle_sigma: float = 1.0,
+    translation_steps: int = 11,
     progress: bool = True,
 ) -> EvaluationResult:
     """The paper's protocol for a model (or the oracle) on a crop dataset.
@@ -779,6 +780,7 @@ def evaluate_model(
         keypoints: obj_id -> ``(N, 3)``; by default the ones in ``meta``, else the
             procedural objects' furthest-point keypoints.
         oracle_sigma: width of the oracle's Gaussians, pixels (``model=None`` only).
+        translation_steps: translation grid points per image axis (the paper: 11).
         progress: show tqdm bars.
 
     Returns:
@@ -789,7 +791,7 @@ def evaluate_model(
     cases = make_cases(dataset, keypoints, model=model, images_per_object=images_per_object,
                        oracle_sigma=oracle_sigma, names=_names_from_meta(meta), progress=progress)
     return evaluate_cases(cases, recursion=recursion, approx=approx, levels=levels, seed=seed,
-                          progress=progress)
+                          translation_steps=translation_steps, progress=progress)
 
 
 def default_keypoints(n: int = 16, seed: int = 0) -> dict[int, torch.Tensor]:
@@ -977,18 +979,14 @@ def run_cli(args: argparse.Namespace) -> int:
         root = Path(args.dataset)
         if not root.is_dir():
             raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
-    records = BopDataset(root, split=args.split)
-    per_obj: dict[int, list] = {}
-    for i in range(len(records)):
-        rec = records[i]
-        oid = int(rec.obj_id)
-        if oid in keypoints and len(per_obj.setdefault(oid, [])) < args.images_per_object:
-            per_obj[oid].append(rec)
-    selected = [r for rs in per_obj.values() for r in rs]
-    if not selected:
-        raise ValueError(f"--dataset: {root} has no test records of the objects {sorted(keypoints)}")
+    records = BopDataset(root, split=args.split, obj_ids=sorted(keypoints))
+    if len(records) == 0:
+        raise ValueError(f"--dataset: {root} ({args.split}) has no usable records of the objects "
+                         f"{sorted(keypoints)}")
     t_data = time.perf_counter() - t0
-    crops = _crop_dataset(selected, keypoints, crop_size, args.seed)
+    # Crop i is drawn from (seed, i) over the whole split, so an image's crop does not depend on
+    # how many images are asked for; make_cases cuts only the first crops of each object.
+    crops = _crop_dataset(records, keypoints, crop_size, args.seed)
     t1 = time.perf_counter()
     cases = make_cases(crops, keypoints, model=model, images_per_object=args.images_per_object,
                        oracle_sigma=args.oracle if args.oracle is not None else 1.0,

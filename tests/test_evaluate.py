@@ -332,6 +332,16 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
     assert list(js["objects"]) == ["box", "clamp"] and all(o["n"] == 2 for o in js["objects"].values())
     # an oracle network beats the uniform distribution
     assert js["mean_ll"] > uniform_ll()
+    # the same protocol through the Python API, on the crop dataset the command builds
+    from kipode.data.bop import BopDataset
+    from kipode.data.crops import CropDataset
+    from kipode.evaluate import default_keypoints, evaluate_model
+
+    kp = default_keypoints()
+    crops = CropDataset(BopDataset(root, split="test"), kp, crop_size=64, seed=1)
+    res = evaluate_model(None, None, crops, images_per_object=2, recursion=1, keypoints=kp, oracle_sigma=2.0,
+                         translation_steps=3, seed=1, progress=False)
+    assert res.to_json()["objects"]["box"]["mean_ll"] == pytest.approx(js["objects"]["box"]["mean_ll"])
     assert main(["evaluate", "--oracle", "2", "--dataset", str(tmp_path / "missing"), "--no-progress"]) == 2
     assert "missing" in capsys.readouterr().err
     assert main(["evaluate", "--oracle", "2", "--dataset", str(root), "--approx", "mixed"]) == 2
