@@ -979,8 +979,8 @@ def run_cli(args: argparse.Namespace) -> int:
         root = Path(args.dataset)
         if not root.is_dir():
             raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
-    records = BopDataset(root, split=args.split, obj_ids=sorted(keypoints))
-    if len(records) == 0:
+    records = [r for r in BopDataset(root, split=args.split) if int(r.obj_id) in keypoints]
+    if not records:
         raise ValueError(f"--dataset: {root} ({args.split}) has no usable records of the objects "
                          f"{sorted(keypoints)}")
     t_data = time.perf_counter() - t0
