@@ -51,6 +51,8 @@ from tqdm.auto import tqdm
 
 from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims
 from kipode.calibration import DEFAULT_LEVELS, check_levels, coverage, level_key, randomized_credible_mass
+from kipode.distribution import LOG_UNIFORM, log_density_bound
+from kipode.so3 import grid_size
 
 __all__ = [
     "UNIFORM_LL",
@@ -83,7 +85,7 @@ __all__ = [
     "run_cli",
 ]
 
-UNIFORM_LL = -math.log(math.pi**2)
+UNIFORM_LL = LOG_UNIFORM
 #: Recursions above this use the coarse-to-fine path (the dense grid gets too large on a CPU).
 DENSE_MAX_RECURSION = 3
 
@@ -102,24 +104,15 @@ def _check_recursion(recursion) -> int:
     return recursion
 
 
-def grid_size(recursion: int) -> int:
-    """The number of cells of the HEALPix SO(3) grid: ``M = 72 * 8**recursion``.
-
-    Example:
-        >>> [grid_size(s) for s in range(4)]
-        [72, 576, 4608, 36864]
-    """
-    return 72 * 8 ** _check_recursion(recursion)
-
-
 def upper_bound(recursion: int) -> float:
-    """The largest log density a grid can give: all mass on one cell, ``log(M / pi^2)``.
+    """The largest log density a grid can give: all mass on one cell, ``log(M / pi^2)``
+    (:func:`kipode.distribution.log_density_bound`).
 
     Example:
         >>> round(upper_bound(3), 3)
         8.226
     """
-    return math.log(grid_size(recursion) / math.pi**2)
+    return log_density_bound(_check_recursion(recursion))
 
 
 def mean_ll(log_likelihoods) -> float:

@@ -275,7 +275,10 @@ class PoseExplorer:
             W.HBox([self.rx, self.ry, self.rz]),
             W.HBox([self.approx_toggle, self.tau_slider, self.recursion_slider]),
             self.loglik_label,
-            W.HBox([self.heatmap_image, self.mollweide_image]),
+            # Wrap instead of squeezing: side by side when the window is wide enough, each
+            # picture at its own aspect ratio (a plain HBox stretched the heatmaps vertically).
+            W.HBox([self.heatmap_image, self.mollweide_image],
+                   layout=W.Layout(flex_flow="row wrap", align_items="flex-start")),
             self.error_html,
         ])
         for w, cls in [(self.widget, "kipode-explorer"), (self.rx, "kipode-rx"), (self.ry, "kipode-ry"),
