@@ -238,8 +238,7 @@ def _record(label: str, result: dict, t0: float) -> None:
 
 
 def test_pose_explorer_notebook(lab, open_notebook):
-    if not NOTEBOOK.exists():
-        pytest.skip(f"{NOTEBOOK.relative_to(REPO)} is not written yet (the harness tests still run)")
+    assert NOTEBOOK.exists(), f"{NOTEBOOK.relative_to(REPO)} is missing: the explorer's notebook is tested"
     t0 = time.monotonic()
     nb = open_notebook(lab, f"notebooks/{NOTEBOOK.name}", "06")
     result = check_explorer(nb, run_timeout=90.0)
