@@ -33,11 +33,12 @@ $(STAMP): requirements.txt pyproject.toml
 browser:
 	@bash .ci/ensure-chromium
 
+lab: export OMP_WAIT_POLICY ?= PASSIVE
 lab: $(STAMP)
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks $(ROOT_FLAG) $(LAB_ARGS)
 
 # OpenMP threads that spin while waiting make torch 30-50x slower when the 2 cores are shared
-# (pytest, notebook kernels, JupyterLab): let them sleep instead.
+# (pytest, notebook kernels, JupyterLab): let them sleep instead (the lab target sets it too).
 test: export OMP_WAIT_POLICY ?= PASSIVE
 test: $(STAMP) browser
 	$(PY) -m ruff check kipode tests benchmarks

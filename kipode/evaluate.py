@@ -128,7 +128,7 @@ def mean_ll(log_likelihoods) -> float:
         >>> mean_ll([1.0, 2.0, 4.5])
         2.5
     """
-    x = as_tensor(log_likelihoods, "log_likelihoods").to(torch.float64).reshape(-1)
+    x = as_tensor(log_likelihoods, "log_likelihoods", dtype=torch.float64).reshape(-1)
     if x.numel() == 0:
         raise ValueError("log_likelihoods: empty, need at least one image")
     check_finite(x, "log_likelihoods")
