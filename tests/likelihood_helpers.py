@@ -13,6 +13,11 @@ K_CROP = torch.tensor([[250.0, 0.0, 31.5], [0.0, 250.0, 31.5], [0.0, 0.0, 1.0]],
 T_OBJ = torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
 
 
+def GEN(seed: int) -> torch.Generator:
+    """A CPU generator seeded with ``seed`` (the tests' one way to make seeded randomness)."""
+    return torch.Generator().manual_seed(seed)
+
+
 def object_keypoints(n: int = 16, seed: int = 0, radius: float = 0.045) -> torch.Tensor:
     """``n`` keypoints of an ellipsoidal object, the farthest at ``radius`` metres (all inside the crop)."""
     g = torch.Generator().manual_seed(seed)

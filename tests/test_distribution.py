@@ -15,6 +15,7 @@ from kipode.distribution import (
 from kipode.likelihood import pose_log_likelihood, translation_grid
 from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
 from tests.likelihood_helpers import (
+    GEN,
     K_CROP,
     R_CROP,
     T_OBJ,
@@ -25,7 +26,6 @@ from tests.likelihood_helpers import (
     smooth_random_log_heatmaps,
 )
 
-GEN = lambda seed: torch.Generator().manual_seed(seed)  # noqa: E731
 SMALL = dict(translation_steps=3, translation_extent=0.002)  # 9 translations: fast eager tests
 
 

@@ -19,6 +19,7 @@ from kipode.likelihood import (
 )
 from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
 from tests.likelihood_helpers import (
+    GEN,
     K_CROP,
     R_CROP,
     T_OBJ,
@@ -27,8 +28,6 @@ from tests.likelihood_helpers import (
     pose_log_heatmaps,
     smooth_random_log_heatmaps,
 )
-
-GEN = lambda seed: torch.Generator().manual_seed(seed)  # noqa: E731
 
 
 def reference_per_keypoint(h, kp, R, t, K, interpolation="bilinear"):
