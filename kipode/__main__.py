@@ -69,6 +69,9 @@ def _add_train(sub) -> None:
     p.add_argument("--export", default=None,
                    help="also copy the final model to this .pt path, with its curve and history beside it")
     p.add_argument("--half", action="store_true", help="store the exported model in float16")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default=d.precision,
+                   help="auto: float16 autocast on CUDA, float32 elsewhere; bf16: bfloat16 autocast "
+                        "(about 2x faster on CPUs with AMX/AVX512-BF16); fp32: off (default: %(default)s)")
     p.add_argument("--train-split", default=d.train_split,
                    help="BOP split to train on (default: %(default)s)")
     p.add_argument("--val-split", default=d.val_split,

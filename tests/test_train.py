@@ -99,6 +99,30 @@ def test_fit_learns(tmp_path):
     assert all(r["images_per_s"] > 0 for r in hist["train"])
 
 
+def test_bf16_autocast_trains_like_float32(tmp_path):
+    """precision="bf16": bfloat16 convolutions, float32 weights and log-softmax; the loss still falls."""
+    data = FakeCrops(24)
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        hist = fit(_net(), data, _config(tmp_path / precision, epochs=4, batch_size=8, lr=5e-3,
+                                         precision=precision), keypoints=data.keypoints, log=_quiet)
+        runs[precision] = [r["loss"] for r in hist["train"]]
+    # the same first batch: bfloat16 (8 bits of mantissa) moves the loss by well under 1 %
+    assert runs["bf16"][0] == pytest.approx(runs["fp32"][0], rel=0.01)
+    assert np.mean(runs["bf16"][-3:]) < 0.93 * runs["bf16"][0]
+    model, _ = load_model(tmp_path / "bf16" / "run" / "model.pt")
+    assert all(v.dtype == torch.float32 for v in model.state_dict().values() if v.is_floating_point())
+
+
+def test_progress_off_prints_no_bar(tmp_path, capsys):
+    data = FakeCrops(8)
+    lines = []
+    fit(_net(), data, _config(tmp_path, epochs=1, progress=False), keypoints=data.keypoints, log=lines.append)
+    captured = capsys.readouterr()
+    assert "step/s" not in captured.err and "it/s" not in captured.err
+    assert any(line.startswith("step 2/2") for line in lines)  # the log lines still come
+
+
 def test_resume_after_a_crash_is_exact(tmp_path):
     data = FakeCrops(12)
     full = fit(_net(), data, _config(tmp_path / "a", epochs=2), keypoints=data.keypoints, log=_quiet)
@@ -156,6 +180,8 @@ def test_config_errors(tmp_path):
         _config(tmp_path, crop_size=48).check()
     with pytest.raises(ValueError, match="device"):
         _config(tmp_path, device="tpu").check()
+    with pytest.raises(ValueError, match="precision: must be one of"):
+        _config(tmp_path, precision="fp8").check()
     data = FakeCrops(3)
     with pytest.raises(ValueError, match="batch_size: 4 is larger than the training set"):
         fit(_net(), data, _config(tmp_path), keypoints=data.keypoints, log=_quiet)
