@@ -8,6 +8,9 @@ in the order ``--help`` shows them. Commands:
   ``python -m kipode train --dataset synthetic --out runs/demo --epochs 2 --quick``.
 * ``evaluate``: the paper's meanLL protocol with calibration (:mod:`kipode.evaluate`), e.g.
   ``python -m kipode evaluate --seed 1 --images-per-object 20 --recursion 3 --json out.json``.
+* ``render``: write a synthetic BOP dataset of the procedural objects
+  (:func:`kipode.data.synthetic.write_dataset`, resumable), e.g.
+  ``python -m kipode render --out data/kipode_synth --split test --images 100 --seed 3``.
 """
 
 from __future__ import annotations
@@ -109,10 +112,54 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return run_cli(args)
 
 
+def _add_render(sub) -> None:
+    from kipode.objects import OBJECT_NAMES
+
+    p = sub.add_parser("render", help="write a synthetic BOP dataset of the procedural objects",
+                       description="Render images of kipode's procedural objects with BOP annotations "
+                                   "(scene_gt, scene_camera, scene_gt_info, models) into OUT/SPLIT. "
+                                   "Resumable: run it again to finish an interrupted split or to add "
+                                   "images (a larger --images).")
+    p.add_argument("--out", required=True, help="dataset root folder")
+    p.add_argument("--split", default="train", help="split folder name (default: %(default)s)")
+    p.add_argument("--images", type=int, default=100, help="images in the split (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="the seed of the split; use different seeds for different splits (default: %(default)s)")
+    p.add_argument("--objects", nargs="+", default=None, choices=OBJECT_NAMES, metavar="NAME",
+                   help=f"objects to show, of {', '.join(OBJECT_NAMES)} (default: all)")
+    p.add_argument("--objects-per-image", type=int, nargs=2, default=(1, 3), metavar=("MIN", "MAX"),
+                   help="annotated objects per image, inclusive range (default: 1 3)")
+    p.add_argument("--format", dest="image_format", choices=["jpg", "png"], default="jpg",
+                   help="image format (default: %(default)s)")
+    p.add_argument("--depth", dest="write_depth", action="store_true", help="also write depth/ images")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+
+
+def _run_render(args: argparse.Namespace) -> int:
+    from kipode.data.synthetic import write_dataset
+    from kipode.objects import default_objects, make_object
+
+    objects = [make_object(n) for n in args.objects] if args.objects else default_objects()
+    lo, hi = args.objects_per_image
+    if not 1 <= lo <= hi:
+        raise ValueError(f"objects-per-image: need 1 <= MIN <= MAX, got {lo} {hi}")
+    if hi > len(objects):
+        raise ValueError(f"objects-per-image: MAX {hi} exceeds the {len(objects)} objects chosen "
+                         "(each appears at most once per image)")
+    info = write_dataset(args.out, objects, split=args.split, n_images=args.images, seed=args.seed,
+                         objects_per_image=(lo, hi), image_format=args.image_format,
+                         write_depth=args.write_depth, progress=args.progress)
+    if not args.progress:  # with the bar, write_dataset prints this summary itself
+        print(f"{info['root']}/{info['split']}: {info['n_images']} images ({info['n_written']} new), "
+              f"{info['n_instances']} object instances, {info['bytes'] / 1e6:.1f} MB")
+    return 0
+
+
 # (name, add-parser function, run function), in --help order. Add new commands here.
 COMMANDS: list[tuple[str, Callable, Callable[[argparse.Namespace], int]]] = [
     ("train", _add_train, _run_train),
     ("evaluate", _add_evaluate, _run_evaluate),
+    ("render", _add_render, _run_render),
 ]
 
 

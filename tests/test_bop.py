@@ -292,3 +292,19 @@ def test_write_ply_keeps_vertex_and_face_colours(tmp_path):
     assert (vc == vc[:, :1]).all()  # one colour per face
     want = np.asarray(clamp.visual.face_colors)[:, :3]
     assert (vc[:, 0] == want).all() and np.allclose(back.triangles, clamp.triangles, atol=1e-6)
+
+
+def test_render_cli_writes_a_readable_dataset_and_resumes(tmp_path, capsys):
+    from kipode.__main__ import main
+
+    args = ["render", "--out", str(tmp_path / "ds"), "--split", "test", "--seed", "4", "--objects", "box",
+            "clamp", "--objects-per-image", "1", "2", "--no-progress"]
+    assert main(args + ["--images", "2"]) == 0
+    assert "2 images (2 new)" in capsys.readouterr().out
+    records = list(BopDataset(tmp_path / "ds", split="test"))
+    assert 2 <= len(records) <= 4 and {int(r.obj_id) for r in records} <= {1, 2}
+    assert records[0].rgb.shape == (480, 640, 3)
+    assert main(args + ["--images", "3"]) == 0  # resumes: only the third image is new
+    assert "3 images (1 new)" in capsys.readouterr().out
+    assert main(args[:-3] + ["3", "3", "--images", "1"]) == 2
+    assert "objects-per-image: MAX 3 exceeds the 2 objects" in capsys.readouterr().err
