@@ -539,7 +539,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         translation_extent: the grid's side in metres (points at ``-extent/2 .. extent/2``).
         approx: ``"coupled"``, ``"independent"`` or a float tau.
         interpolation: ``"bilinear"`` or ``"nearest"``.
-        chunk_size: rotations per chunk (default: about 2 M look-ups a chunk).
+        chunk_size: rotations per chunk (default: about 8 M look-ups a chunk compiled, 0.5 M eager).
         compile: run the chunk kernels under ``torch.compile`` (True), eagerly (False), or decide
             (None): the environment variable ``KIPODE_COMPILE`` (1 or 0) if set, else compile for
             calls of at least 4 M poses outside quick mode. The first compiled call of a process
@@ -594,7 +594,11 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
     bilinear = interpolation == "bilinear"
     chunk = None
     if _use_compile(compile, B * T * T):
-        m = int(chunk_size) if chunk_size is not None else max(1, (1 << 21) // (n * T * T))  # ~2 M look-ups
+        # ~8 M look-ups a chunk: each chunk wakes the thread pool, which costs milliseconds under
+        # OMP_WAIT_POLICY=PASSIVE (4x smaller chunks were ~30 % slower). A power of two: HEALPix grids
+        # (72 * 8**s rotations) then split into whole chunks (4096 rotations at N=16, T=11).
+        m = int(chunk_size) if chunk_size is not None else \
+            1 << max(0, ((1 << 23) // (n * T * T)).bit_length() - 1)
         chunk = _compiled_chunk(h.device.type, (h.device.type, dtype, n, r, T, m, bilinear))
     if chunk is None:
         m = int(chunk_size) if chunk_size is not None else max(1, (1 << 19) // (n * T * T))  # cache-friendly
