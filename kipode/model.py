@@ -29,8 +29,9 @@ nothing is ever downloaded).
 ``width`` multiplies every channel count (``width=1`` is the paper's network: 17.8 M
 parameters with five objects, 71 MB in float32); ``width=0.5`` has a quarter of the parameters
 and of the multiply-adds (4.5 M, 18 MB) and ``width=0.25`` a sixteenth (1.1 M, 4.5 MB), which is
-what makes training on two CPU cores feasible (the shipped model is ``width=0.25`` at 64 x 64;
-see ``data/models/README.md``). ImageNet weights exist only for ``width=1``.
+what makes training on two CPU cores feasible (the shipped model is ``width=0.5`` at 64 x 64,
+trained with bfloat16 autocast; see ``data/models/README.md``). ImageNet weights exist only for
+``width=1``.
 
 The loss is Eq. 7: the sum over the N keypoints of the cross-entropy between the Gaussian
 target heatmap ``N(k_i, sigma)`` and the predicted heatmap, averaged over the batch
