@@ -124,7 +124,8 @@ def _add_render(sub) -> None:
     p.add_argument("--split", default="train", help="split folder name (default: %(default)s)")
     p.add_argument("--images", type=int, default=100, help="images in the split (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0,
-                   help="the seed of the split; use different seeds for different splits (default: %(default)s)")
+                   help="the seed of the split; use different seeds for different splits "
+                        "(default: %(default)s)")
     p.add_argument("--objects", nargs="+", default=None, choices=OBJECT_NAMES, metavar="NAME",
                    help=f"objects to show, of {', '.join(OBJECT_NAMES)} (default: all)")
     p.add_argument("--objects-per-image", type=int, nargs=2, default=(1, 3), metavar=("MIN", "MAX"),
