@@ -69,8 +69,9 @@ __all__ = [
 ]
 
 TRAIN_SEED_OFFSET = 10_000
-PRECISIONS = ("auto", "fp32", "bf16")
 VAL_SEED_OFFSET = 20_000
+#: The values of ``TrainConfig.precision``.
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @dataclass
@@ -405,7 +406,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     use_amp = device.type == "cuda" and config.precision == "auto"  # float16 needs the gradient scaler
     autocast_dtype = torch.bfloat16 if config.precision == "bf16" else torch.float16
     use_autocast = use_amp or config.precision == "bf16"
-    # NHWC is oneDNN's native layout for convolutions: ~20 % faster training on the CPU, same numbers.
+    # NHWC is oneDNN's native layout for convolutions: ~20 % faster training on the CPU, same maths.
     memory_format = torch.channels_last if device.type == "cpu" else torch.contiguous_format
     model.to(memory_format=memory_format)
     n_items = len(train_set)
