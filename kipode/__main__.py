@@ -141,9 +141,7 @@ def _run_render(args: argparse.Namespace) -> int:
     from kipode.objects import default_objects, make_object
 
     objects = [make_object(n) for n in args.objects] if args.objects else default_objects()
-    lo, hi = args.objects_per_image
-    if not 1 <= lo <= hi:
-        raise ValueError(f"objects-per-image: need 1 <= MIN <= MAX, got {lo} {hi}")
+    lo, hi = args.objects_per_image  # write_dataset checks 1 <= MIN <= MAX; it would cap MAX silently
     if hi > len(objects):
         raise ValueError(f"objects-per-image: MAX {hi} exceeds the {len(objects)} objects chosen "
                          "(each appears at most once per image)")

@@ -17,6 +17,7 @@ __all__ = [
     "as_tensor",
     "check_shape",
     "check_finite",
+    "is_positive_int",
     "flatten_batch_dims",
     "unflatten_batch_dims",
 ]
@@ -93,6 +94,11 @@ def check_shape(x: torch.Tensor, spec: Sequence, name: str) -> None:
         ok = all(want is None or want == got for want, got in zip(core, tail))
     if not ok:
         raise ShapeError(f"{name}: expected shape {pretty}, got {shape}")
+
+
+def is_positive_int(x) -> bool:
+    """True for an ``int`` or numpy integer ``>= 1`` (``True`` is a bool, not a count)."""
+    return isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= 1
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from kipode._checks import as_tensor, check_shape, flatten_batch_dims, unflatten_batch_dims
+from kipode._checks import as_tensor, check_shape, flatten_batch_dims, is_positive_int, unflatten_batch_dims
 from kipode.likelihood import check_log_heatmaps, grid_log_likelihood
 from kipode.so3 import _check_recursion, grid_rotations, grid_size, healpix_grid, nearest
 
@@ -394,7 +394,7 @@ def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: 
     if lo > hi:
         raise ValueError(f"coarse_recursion: must be <= recursion ({hi}), got {lo}")
     keep = grid_size(lo) // 8 if keep is None else keep
-    if isinstance(keep, bool) or not isinstance(keep, (int, np.integer)) or keep < 1:
+    if not is_positive_int(keep):
         raise ValueError(f"keep: must be a positive int (cells refined per level), got {keep!r}")
     h = check_log_heatmaps(log_heatmaps)
     kw = dict(translation_steps=translation_steps, translation_extent=translation_extent, approx=approx,

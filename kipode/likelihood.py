@@ -53,6 +53,7 @@ from kipode._checks import (
     check_finite,
     check_shape,
     flatten_batch_dims,
+    is_positive_int,
     unflatten_batch_dims,
 )
 from kipode._env import quick_mode
@@ -113,10 +114,6 @@ def approx_tau(approx, n_keypoints: int) -> float:
         raise ValueError(f"approx: tau must be a positive finite number (1 = independent, N = coupled), "
                          f"got {approx!r}")
     return tau
-
-
-def _is_positive_int(x) -> bool:
-    return isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= 1
 
 
 def _check_interpolation(interpolation) -> str:
@@ -379,7 +376,7 @@ def translation_offsets(steps: int = 11, extent: float = 0.010, *, dtype=None, d
         >>> translation_offsets(5, 0.004, dtype=torch.float64)
         tensor([-0.0020, -0.0010,  0.0000,  0.0010,  0.0020], dtype=torch.float64)
     """
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+    if not is_positive_int(steps):
         raise ValueError(f"translation_steps: must be a positive int, got {steps!r}")
     if not (isinstance(extent, (int, float, np.floating)) and math.isfinite(extent) and extent >= 0):
         raise ValueError(f"translation_extent: must be a finite number >= 0 (metres), got {extent!r}")
@@ -558,7 +555,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         (-0.5754, -0.5754)
     """
     interpolation = _check_interpolation(interpolation)
-    if chunk_size is not None and not _is_positive_int(chunk_size):
+    if chunk_size is not None and not is_positive_int(chunk_size):
         raise ValueError(f"chunk_size: must be a positive int, got {chunk_size!r}")
     h = check_log_heatmaps(log_heatmaps)
     n, r = h.shape[0], h.shape[-1]

@@ -402,13 +402,12 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     out.mkdir(parents=True, exist_ok=True)
     log = log or (lambda s: tqdm.write(s, file=sys.stderr))
     device = _resolve_device(config.device)
-    model.to(device)
     use_amp = device.type == "cuda" and config.precision == "auto"  # float16 needs the gradient scaler
     autocast_dtype = torch.bfloat16 if config.precision == "bf16" else torch.float16
     use_autocast = use_amp or config.precision == "bf16"
     # NHWC is oneDNN's native layout for convolutions: ~20 % faster training on the CPU, same maths.
     memory_format = torch.channels_last if device.type == "cpu" else torch.contiguous_format
-    model.to(memory_format=memory_format)
+    model.to(device, memory_format=memory_format)
     n_items = len(train_set)
     steps_per_epoch = n_items // config.batch_size
     if steps_per_epoch < 1:
