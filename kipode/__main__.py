@@ -69,6 +69,11 @@ def _add_train(sub) -> None:
                    help="target Gaussian std in pixels (default: %(default)s)")
     p.add_argument("--pretrained", default=None,
                    help="local torchvision resnet18 state_dict (.pth) for the encoder; width 1 only")
+    p.add_argument("--init", default=None,
+                   help="start from the weights of this kipode model.pt (fine-tuning; the optimizer "
+                        "and learning-rate schedule start afresh)")
+    p.add_argument("--cache-gb", type=float, default=d.cache_gb,
+                   help="GB of decoded training images kept in memory (default: %(default)s)")
     p.add_argument("--export", default=None,
                    help="also copy the final model to this .pt path, with its curve and history beside it")
     p.add_argument("--half", action="store_true", help="store the exported model in float16")
@@ -113,6 +118,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_render(sub) -> None:
+    from kipode.data.synthetic import default_render_workers
     from kipode.objects import OBJECT_NAMES
 
     p = sub.add_parser("render", help="write a synthetic BOP dataset of the procedural objects",
@@ -133,6 +139,8 @@ def _add_render(sub) -> None:
     p.add_argument("--format", dest="image_format", choices=["jpg", "png"], default="jpg",
                    help="image format (default: %(default)s)")
     p.add_argument("--depth", dest="write_depth", action="store_true", help="also write depth/ images")
+    p.add_argument("--workers", type=int, default=default_render_workers(),
+                   help="processes rendering in parallel (default: the CPU count, at most 8: %(default)s)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
 
 
@@ -147,7 +155,7 @@ def _run_render(args: argparse.Namespace) -> int:
                          "(each appears at most once per image)")
     info = write_dataset(args.out, objects, split=args.split, n_images=args.images, seed=args.seed,
                          objects_per_image=(lo, hi), image_format=args.image_format,
-                         write_depth=args.write_depth, progress=args.progress)
+                         write_depth=args.write_depth, progress=args.progress, workers=args.workers)
     if not args.progress:  # with the bar, write_dataset prints this summary itself
         print(f"{info['root']}/{info['split']}: {info['n_images']} images ({info['n_written']} new), "
               f"{info['n_instances']} object instances, {info['bytes'] / 1e6:.1f} MB")

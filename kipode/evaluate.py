@@ -881,14 +881,15 @@ def _write_synthetic(root: Path, objects: Sequence[str], images_per_object: int,
                      progress: bool) -> None:
     """Write test images until each object has ``images_per_object`` kept instances."""
     from kipode.data.bop import BopDataset
-    from kipode.data.synthetic import write_dataset
+    from kipode.data.synthetic import default_render_workers, write_dataset
     from kipode.objects import make_object
 
     models = [make_object(n) for n in objects]
     # One to three objects per image: about two in five images show a given object of five.
     n_images = math.ceil(1.3 * images_per_object * len(models) / 2.0) + 2
     for _ in range(12):
-        write_dataset(root, models, split="test", n_images=n_images, seed=seed, progress=progress)
+        write_dataset(root, models, split="test", n_images=n_images, seed=seed, progress=progress,
+                      workers=default_render_workers())
         counts: dict[int, int] = {}
         for rec in BopDataset(root, split="test"):
             counts[rec.obj_id] = counts.get(rec.obj_id, 0) + 1

@@ -51,7 +51,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from kipode._env import quick_mode
-from kipode.checkpoint import load_checkpoint, model_metadata, save_checkpoint
+from kipode.checkpoint import keypoints_from_meta, load_checkpoint, model_metadata, save_checkpoint
 from kipode.model import KeypointUNet, heatmap_loss, load_imagenet_weights, predict_log_heatmaps
 
 __all__ = [
@@ -64,6 +64,7 @@ __all__ = [
     "make_datasets",
     "object_keypoints",
     "export_model",
+    "init_from_checkpoint",
     "TRAIN_SEED_OFFSET",
     "VAL_SEED_OFFSET",
 ]
@@ -107,6 +108,8 @@ class TrainConfig:
         n_keypoints: keypoints per object (paper: 16).
         sigma: standard deviation of the target Gaussians in pixels (paper: 1).
         pretrained: a local torchvision ``resnet18`` state_dict for the encoder (width 1 only).
+        init: a kipode checkpoint (``model.pt``) whose weights the run starts from (fine-tuning,
+            e.g. on more data); the optimizer and learning-rate schedule start afresh.
         export: also write the final model (and its curve and history) to this ``.pt`` path.
         half: store the exported model's weights as float16.
         precision: ``"auto"`` (float16 autocast on CUDA, float32 elsewhere), ``"bf16"`` (bfloat16
@@ -145,6 +148,7 @@ class TrainConfig:
     n_keypoints: int = 16
     sigma: float = 1.0
     pretrained: str | None = None
+    init: str | None = None
     export: str | None = None
     half: bool = False
     precision: str = "auto"
@@ -274,6 +278,39 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 
 # ----------------------------------------------------------------------------- validation
+
+
+def _check_same_network(meta: dict, path: Path, model: KeypointUNet, crop_size: int) -> None:
+    """Raise a ``ValueError`` naming ``path`` unless its checkpoint has ``model``'s architecture,
+    objects and crop size."""
+    for key, want in (("crop_size", crop_size), ("width", model.width), ("n_keypoints", model.n_keypoints)):
+        if meta[key] != want:
+            raise ValueError(f"{path}: was trained with {key}={meta[key]}, this run has {want}")
+    ids = [o["obj_id"] for o in meta["objects"]]
+    if ids != list(model.obj_ids):
+        raise ValueError(f"{path}: serves objects {ids}, this run {list(model.obj_ids)}")
+
+
+def init_from_checkpoint(model: KeypointUNet, path: str | Path, *, crop_size: int, keypoints: dict) -> dict:
+    """Load a trained model's weights into ``model`` to fine-tune it (``TrainConfig.init``).
+
+    The checkpoint must match the run: the same width, keypoint count, crop size, objects and
+    object-frame keypoints (heatmap channel ``i`` means keypoint ``i``). Optimizer and schedule are
+    not taken from it: a fine-tuning run has its own.
+
+    Returns:
+        The checkpoint's metadata.
+    """
+    path = Path(path)
+    ckpt = load_checkpoint(path, map_location="cpu")
+    meta = ckpt["meta"]
+    _check_same_network(meta, path, model, crop_size)
+    theirs = keypoints_from_meta(meta)
+    for i, kp in keypoints.items():
+        if not torch.allclose(theirs[int(i)], torch.as_tensor(kp, dtype=torch.float32), atol=1e-6):
+            raise ValueError(f"{path}: object {i}'s keypoints differ from this run's")
+    model.load_state_dict(ckpt["state_dict"])
+    return meta
 
 
 def validate(model: KeypointUNet, items: Sequence[dict], keypoints: dict, *, recursion: int = 2,
@@ -434,13 +471,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
         meta, tr = ckpt["meta"], ckpt["training"]
         if tr is None:
             raise ValueError(f"{last_path}: holds no training state (optimizer, step) to resume from")
-        for key, want in (("crop_size", config.crop_size), ("width", model.width),
-                          ("n_keypoints", model.n_keypoints)):
-            if meta[key] != want:
-                raise ValueError(f"{last_path}: was trained with {key}={meta[key]}, this run has {want}")
-        ids = [o["obj_id"] for o in meta["objects"]]
-        if ids != list(model.obj_ids):
-            raise ValueError(f"{last_path}: serves objects {ids}, this run {list(model.obj_ids)}")
+        _check_same_network(meta, last_path, model, config.crop_size)
         if tr.get("total_steps") != total_steps:
             log(f"warning: the run had {tr.get('total_steps')} steps in all, now {total_steps}: "
                 "the learning-rate schedule changes")
@@ -662,7 +693,7 @@ def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
     from kipode.data.crops import CropDataset
 
     if config.dataset == "synthetic":
-        from kipode.data.synthetic import write_dataset
+        from kipode.data.synthetic import default_render_workers, write_dataset
         from kipode.objects import OBJECT_NAMES, make_object
 
         chosen = config.objects or list(OBJECT_NAMES)
@@ -678,11 +709,11 @@ def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
 
         write_dataset(root, objs, split="train", n_images=n_images(config.images_per_object),
                       seed=config.seed + TRAIN_SEED_OFFSET, objects_per_image=per_image,
-                      progress=config.progress)
+                      progress=config.progress, workers=default_render_workers())
         if config.val_images_per_object:
             write_dataset(root, objs, split="val", n_images=n_images(config.val_images_per_object),
                           seed=config.seed + VAL_SEED_OFFSET, objects_per_image=per_image,
-                          progress=config.progress)
+                          progress=config.progress, workers=default_render_workers())
         log(f"synthetic data ready in {root} ({time.perf_counter() - t0:.1f} s)")
         train_records = BopDataset(root, split="train")
         val_records = BopDataset(root, split="val") if config.val_images_per_object else []
@@ -740,7 +771,7 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     if config.quick or quick_mode():
         config = dataclasses.replace(quick_config(), **{k: getattr(config, k) for k in
                                                         ("out", "seed", "device", "resume", "dataset",
-                                                         "plot", "progress")})
+                                                         "plot", "progress", "init")})
     log = log or (lambda s: tqdm.write(s, file=sys.stderr))
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -753,6 +784,13 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     model = KeypointUNet(sorted(keypoints), config.n_keypoints, width=config.width)
     if config.pretrained:
         load_imagenet_weights(model, config.pretrained)
+    if config.init:
+        if config.resume and (Path(config.out) / "last.pt").is_file():
+            log(f"init: {config.init} is not used, the run resumes from {config.out}/last.pt")
+        else:
+            init_meta = init_from_checkpoint(model, config.init, crop_size=config.crop_size,
+                                             keypoints=keypoints)
+            log(f"init: weights from {config.init} (trained {init_meta.get('step', '?')} steps)")
     history = fit(model, train_set, config, keypoints=keypoints, val_items=val_items, names=names, log=log)
     result = dict(history, out=str(config.out), export=None)
     if config.export:

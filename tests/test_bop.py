@@ -170,9 +170,27 @@ def test_resume_without_loss(tmp_path):
         write_dataset(part, OBJS, n_images=7, seed=3, **SMALL)
 
 
+def test_parallel_writer_writes_the_same_files(tmp_path):
+    """workers=2 renders in two processes; every file (two scenes' worth, a resume included) is
+    byte-identical to the single-process dataset's."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    write_dataset(one, OBJS, n_images=10, seed=4, images_per_scene=4, write_depth=True, **SMALL)
+    # two scenes of four images: on the pool; then the resume's last two images, in this process
+    write_dataset(two, OBJS, n_images=8, seed=4, images_per_scene=4, write_depth=True, workers=2, **SMALL)
+    info = write_dataset(two, OBJS, n_images=10, seed=4, images_per_scene=4, write_depth=True, workers=2,
+                         **SMALL)
+    assert info["n_written"] == 2
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    assert len(files) > 30 and files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
+    for name in files:
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
+
+
 def test_writer_argument_errors(tmp_path):
     with pytest.raises(ValueError, match="image_format"):
         write_dataset(tmp_path, OBJS, n_images=1, image_format="bmp", **SMALL)
+    with pytest.raises(ValueError, match="workers: must be a positive int"):
+        write_dataset(tmp_path, OBJS, n_images=1, workers=0, **SMALL)
     with pytest.raises(ValueError, match="objects_per_image"):
         write_dataset(tmp_path, OBJS, n_images=1, objects_per_image=(0, 2), **SMALL)
     with pytest.raises(ValueError, match="obj_ids"):

@@ -18,7 +18,15 @@ from torch.utils.data import Dataset
 from kipode.__main__ import main
 from kipode.checkpoint import load_checkpoint, load_model
 from kipode.model import KeypointUNet
-from kipode.train import TrainConfig, _lr_factor, _rng_state, _set_rng_state, fit, validate
+from kipode.train import (
+    TrainConfig,
+    _lr_factor,
+    _rng_state,
+    _set_rng_state,
+    fit,
+    init_from_checkpoint,
+    validate,
+)
 
 R_CROP = 32
 N_KP = 4
@@ -175,6 +183,32 @@ def test_resume_refuses_another_architecture(tmp_path):
             log=_quiet)
 
 
+def test_init_from_checkpoint_starts_from_the_trained_weights(tmp_path):
+    data = FakeCrops(24)
+    hist = fit(_net(), data, _config(tmp_path, epochs=4, batch_size=8, lr=5e-3), keypoints=data.keypoints,
+               log=_quiet)
+    path = tmp_path / "run" / "model.pt"
+    fresh = _net(seed=5)
+    meta = init_from_checkpoint(fresh, path, crop_size=R_CROP, keypoints=data.keypoints)
+    assert meta["step"] == 12
+    trained, _ = load_model(path)
+    for (k, a), b in zip(trained.state_dict().items(), fresh.state_dict().values()):
+        assert torch.equal(a, b), k
+    # Fine-tuning starts where the first run ended, far below a fresh network's first loss.
+    tuned = fit(fresh, data, _config(tmp_path / "tune", epochs=1, batch_size=8, lr=1e-3),
+                keypoints=data.keypoints, log=_quiet)
+    assert tuned["train"][0]["loss"] < 0.97 * hist["train"][0]["loss"]
+    assert tuned["train"][0]["loss"] == pytest.approx(hist["train"][-1]["loss"], rel=0.05)
+    with pytest.raises(ValueError, match="width=0.125, this run has 0.5"):
+        init_from_checkpoint(KeypointUNet([1, 2], N_KP, width=0.5), path, crop_size=R_CROP,
+                             keypoints=data.keypoints)
+    with pytest.raises(ValueError, match="crop_size=32, this run has 64"):
+        init_from_checkpoint(_net(), path, crop_size=64, keypoints=data.keypoints)
+    moved = {i: kp + 0.001 for i, kp in data.keypoints.items()}
+    with pytest.raises(ValueError, match="object 1's keypoints differ"):
+        init_from_checkpoint(_net(), path, crop_size=R_CROP, keypoints=moved)
+
+
 def test_config_errors(tmp_path):
     with pytest.raises(ValueError, match="crop_size: must be a multiple of 32"):
         _config(tmp_path, crop_size=48).check()
@@ -222,6 +256,16 @@ def test_cli_quick_run(tmp_path, capsys):
     assert meta["args"]["quick"] is True and meta["step"] == meta["args"]["max_steps"]
     assert [o["name"] for o in meta["objects"]] == ["box", "clamp"]
     assert f"model: {out}/model.pt" in capsys.readouterr().out
+
+
+def test_cli_init_fine_tunes_a_model(tmp_path, capsys):
+    first = tmp_path / "first"
+    assert main(["train", "--quick", "--out", str(first)]) == 0
+    second = tmp_path / "second"
+    assert main(["train", "--quick", "--out", str(second), "--init", str(first / "model.pt")]) == 0
+    assert f"init: weights from {first / 'model.pt'}" in capsys.readouterr().err
+    _, meta = load_model(second / "model.pt")
+    assert meta["args"]["init"] == str(first / "model.pt")
 
 
 def test_cli_errors(tmp_path, capsys):

@@ -30,20 +30,25 @@ Example:
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 import trimesh
 from tqdm.auto import tqdm
 
+from kipode._checks import is_positive_int
 from kipode.data.bop_io import read_json, write_image, write_json_atomic, write_ply
 from kipode.objects import ObjectModel, default_objects
 from kipode.render import random_light, render_scene
 
-__all__ = ["YCBV_K", "write_dataset", "write_models", "random_background", "random_rotation",
-           "bbox_of_mask", "DEPTH_SCALE"]
+__all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "random_background",
+           "random_rotation", "bbox_of_mask", "DEPTH_SCALE"]
 
 # YCB-V's intrinsics (BOP's camera_uw.json), the default camera, 640 x 480.
 YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
@@ -151,6 +156,11 @@ def _bbox_of_projection(mesh: trimesh.Trimesh, R, t, K) -> list[int]:
     return [x0, y0, max(x1 - x0 + 1, 0), max(y1 - y0 + 1, 0)]
 
 
+def default_render_workers() -> int:
+    """Processes :func:`write_dataset` should render with on this machine: its CPU count, at most 8."""
+    return max(1, min(8, os.cpu_count() or 1))
+
+
 def write_models(root, objects: list[ObjectModel]) -> Path:
     """Write ``models/obj_{id:06d}.ply`` (mm, vertex colours or texture) and ``models_info.json``."""
     models = Path(root) / "models"
@@ -211,6 +221,93 @@ def _make_image(g: int, seed: int, objects, K, width, height, objects_per_image,
     return poses, out
 
 
+class _ImageJob(NamedTuple):
+    """What every image of a split shares (sent once to each worker process)."""
+
+    objects: list
+    K: np.ndarray
+    width: int
+    height: int
+    objects_per_image: tuple[int, int]
+    occluders: tuple[int, int]
+    size_px: tuple[float, float]
+    seed: int
+    image_format: str
+    write_depth: bool
+
+
+def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[int, list, list]:
+    """Render image ``g`` and write its rgb, masks (and depth) files into ``scene``.
+
+    Returns:
+        ``(im_id, scene_gt entries, scene_gt_info entries)`` for the scene's JSON files.
+    """
+    K = job.K
+    poses, out = _make_image(g, job.seed, job.objects, K, job.width, job.height, job.objects_per_image,
+                             job.occluders, job.size_px)
+    gt, gt_info = [], []
+    for gt_idx, (j, R, t) in enumerate(poses):
+        o = job.objects[j]
+        full, visib = out.masks[gt_idx], out.masks_visib[gt_idx]
+        n_all, n_visib = int(full.sum()), int(visib.sum())
+        gt.append({"cam_R_m2c": [float(x) for x in R.reshape(-1)],
+                   "cam_t_m2c": [float(x) for x in t * 1000.0], "obj_id": int(o.obj_id)})
+        gt_info.append({"bbox_obj": _bbox_of_projection(o.mesh, R, t, K),
+                        "bbox_visib": bbox_of_mask(visib),
+                        "px_count_all": n_all, "px_count_valid": n_all, "px_count_visib": n_visib,
+                        "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0})
+        name = f"{im_id:06d}_{gt_idx:06d}.png"
+        write_image(scene / "mask" / name, full.astype(np.uint8) * 255)
+        write_image(scene / "mask_visib" / name, visib.astype(np.uint8) * 255)
+    if job.write_depth:
+        d_units = np.round(out.depth * 1000.0 / DEPTH_SCALE)
+        write_image(scene / "depth" / f"{im_id:06d}.png", np.clip(d_units, 0, 65535).astype(np.uint16))
+    # The rgb file goes last: an image counts as written once its rgb file and annotations exist.
+    write_image(scene / "rgb" / f"{im_id:06d}.{job.image_format}", out.rgb)
+    return im_id, gt, gt_info
+
+
+_WORKER_JOB: _ImageJob | None = None
+
+
+def _init_worker(job: _ImageJob) -> None:
+    global _WORKER_JOB
+    _WORKER_JOB = job
+    cv2.setNumThreads(1)  # one image per process; the processes are the parallelism
+
+
+def _worker_write(task: tuple[int, str, int]) -> tuple[int, list, list]:
+    g, scene, im_id = task
+    return _write_one_image(_WORKER_JOB, g, Path(scene), im_id)
+
+
+@contextmanager
+def _image_writer(job: _ImageJob, workers: int):
+    """A function ``tasks -> iterator of results`` in task order: in this process when ``workers``
+    is 1 or there are fewer than two tasks per worker, else on a pool of ``workers`` processes
+    (each image is independent), started on first use and shut down on exit."""
+    pool = None
+
+    def write(tasks):
+        nonlocal pool
+        if workers <= 1 or len(tasks) < 2 * workers:
+            return (_write_one_image(job, g, Path(scene), im_id) for g, scene, im_id in tasks)
+        if pool is None:
+            # spawn, not fork: a forked child of a process that has used torch's or OpenCV's thread
+            # pools can deadlock in them (it did, in cv2.setNumThreads). Each worker imports kipode
+            # afresh, a few seconds, which is why small writes stay in this process.
+            ctx = multiprocessing.get_context("spawn")
+            pool = ctx.Pool(workers, initializer=_init_worker, initargs=(job,))
+        return pool.imap(_worker_write, tasks, chunksize=2)
+
+    try:
+        yield write
+    finally:
+        if pool is not None:
+            pool.terminate()  # every result has been consumed, or an error is on its way up
+            pool.join()
+
+
 def _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px, image_format,
               images_per_scene, write_depth):
     return {"split": split, "seed": int(seed), "width": int(width), "height": int(height),
@@ -230,7 +327,7 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
                   objects_per_image: tuple[int, int] = (1, 3), occluders: tuple[int, int] = (0, 2),
                   size_px: tuple[float, float] = (100.0, 250.0), image_format: str = "jpg",
                   images_per_scene: int = 1000, write_depth: bool = False, flush_every: int = 50,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, workers: int = 1) -> dict:
     """Render a synthetic BOP dataset (resumable, reproducible from ``seed``).
 
     Args:
@@ -250,6 +347,10 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         write_depth: also write ``depth/`` (uint16 png, :data:`DEPTH_SCALE` mm per unit).
         flush_every: rewrite the JSON files (atomically) after this many new images.
         progress: show a tqdm progress bar and print a summary.
+        workers: processes rendering in parallel (1: this process); about linear up to the
+            number of cores. Every image is drawn from its own seed, so the files are the same
+            for any number of workers. The workers are started with ``spawn``, so a script that
+            passes ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.
 
     Returns:
         dict with ``root``, ``split``, ``n_images``, ``n_written`` (this call), ``n_instances``,
@@ -276,6 +377,8 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         raise ValueError(f"size_px: need 0 < low <= high, got {size_px!r}")
     if images_per_scene < 1:
         raise ValueError(f"images_per_scene: must be positive, got {images_per_scene!r}")
+    if not is_positive_int(workers):
+        raise ValueError(f"workers: must be a positive int, got {workers!r}")
     K = YCBV_K if K is None else np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.allclose(K[2], [0, 0, 1]):
         raise ValueError(f"K: must be a (3, 3) pinhole matrix with last row (0, 0, 1), got {K.tolist()}")
@@ -299,58 +402,42 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
     n_written, n_instances = 0, 0
     bar = tqdm(total=int(n_images), desc=f"{root.name}/{split}", disable=not progress, unit="img")
     n_scenes = (int(n_images) + images_per_scene - 1) // images_per_scene
-    for scene_id in range(n_scenes):
-        scene = root / split / f"{scene_id:06d}"
-        for sub in ("rgb", "mask", "mask_visib") + (("depth",) if write_depth else ()):
-            (scene / sub).mkdir(parents=True, exist_ok=True)
-        files = {name: scene / f"{name}.json" for name in ("scene_gt", "scene_camera", "scene_gt_info")}
-        data = {name: (read_json(p) if p.exists() else {}) for name, p in files.items()}
-        for name, d in data.items():
-            if not isinstance(d, dict):
-                raise ValueError(f"{files[name]}: expected a JSON object keyed by image id")
-        pending = 0
-        im_ids = range(min(images_per_scene, int(n_images) - scene_id * images_per_scene))
-        for im_id in im_ids:
-            key = str(im_id)
-            rgb_path = scene / "rgb" / f"{im_id:06d}.{image_format}"
-            if all(key in d for d in data.values()) and rgb_path.exists():
-                n_instances += len(data["scene_gt"][key])
+    job = _ImageJob(objects, K, width, height, objects_per_image, occluders, size_px, seed, image_format,
+                    write_depth)
+    with _image_writer(job, workers) as write_images:
+        for scene_id in range(n_scenes):
+            scene = root / split / f"{scene_id:06d}"
+            for sub in ("rgb", "mask", "mask_visib") + (("depth",) if write_depth else ()):
+                (scene / sub).mkdir(parents=True, exist_ok=True)
+            files = {name: scene / f"{name}.json" for name in ("scene_gt", "scene_camera", "scene_gt_info")}
+            data = {name: (read_json(p) if p.exists() else {}) for name, p in files.items()}
+            for name, d in data.items():
+                if not isinstance(d, dict):
+                    raise ValueError(f"{files[name]}: expected a JSON object keyed by image id")
+            todo = []
+            for im_id in range(min(images_per_scene, int(n_images) - scene_id * images_per_scene)):
+                key = str(im_id)
+                rgb_path = scene / "rgb" / f"{im_id:06d}.{image_format}"
+                if all(key in d for d in data.values()) and rgb_path.exists():
+                    n_instances += len(data["scene_gt"][key])
+                    bar.update(1)
+                else:
+                    todo.append((scene_id * images_per_scene + im_id, str(scene), im_id))
+            pending = 0
+            for im_id, gt, gt_info in write_images(todo):
+                key = str(im_id)
+                data["scene_gt"][key] = gt
+                data["scene_gt_info"][key] = gt_info
+                data["scene_camera"][key] = {"cam_K": [float(x) for x in K.reshape(-1)],
+                                             "depth_scale": DEPTH_SCALE}
+                n_written += 1
+                n_instances += len(gt)
+                pending += 1
                 bar.update(1)
-                continue
-            g = scene_id * images_per_scene + im_id
-            poses, out = _make_image(g, seed, objects, K, width, height, objects_per_image, occluders,
-                                     size_px)
-            gt, gt_info = [], []
-            for gt_idx, (j, R, t) in enumerate(poses):
-                o = objects[j]
-                full, visib = out.masks[gt_idx], out.masks_visib[gt_idx]
-                n_all, n_visib = int(full.sum()), int(visib.sum())
-                gt.append({"cam_R_m2c": [float(x) for x in R.reshape(-1)],
-                           "cam_t_m2c": [float(x) for x in t * 1000.0], "obj_id": int(o.obj_id)})
-                gt_info.append({"bbox_obj": _bbox_of_projection(o.mesh, R, t, K),
-                                "bbox_visib": bbox_of_mask(visib),
-                                "px_count_all": n_all, "px_count_valid": n_all, "px_count_visib": n_visib,
-                                "visib_fract": float(n_visib / n_all) if n_all > 0 else 0.0})
-                name = f"{im_id:06d}_{gt_idx:06d}.png"
-                write_image(scene / "mask" / name, full.astype(np.uint8) * 255)
-                write_image(scene / "mask_visib" / name, visib.astype(np.uint8) * 255)
-            if write_depth:
-                d_units = np.round(out.depth * 1000.0 / DEPTH_SCALE)
-                write_image(scene / "depth" / f"{im_id:06d}.png",
-                            np.clip(d_units, 0, 65535).astype(np.uint16))
-            write_image(rgb_path, out.rgb)
-            data["scene_gt"][key] = gt
-            data["scene_gt_info"][key] = gt_info
-            data["scene_camera"][key] = {"cam_K": [float(x) for x in K.reshape(-1)],
-                                         "depth_scale": DEPTH_SCALE}
-            n_written += 1
-            n_instances += len(gt)
-            pending += 1
-            bar.update(1)
-            if pending >= flush_every:
-                _flush(files, data)
-                pending = 0
-        _flush(files, data)
+                if pending >= flush_every:
+                    _flush(files, data)
+                    pending = 0
+            _flush(files, data)
     bar.close()
     seconds = time.perf_counter() - t_start
     size = _dir_bytes(root / split)
