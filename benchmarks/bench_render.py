@@ -6,7 +6,8 @@ Prints, per object, the milliseconds per 128 x 128 frame of :func:`kipode.render
 simple reference rasteriser (a Python loop over faces, each vectorised over its bounding box,
 the textbook scheme), their ratio, and their agreement (share of pixels whose mask differs);
 then the synthetic BOP writer's images per second at 640 x 480 and the crop dataset's items per
-second. The figures depend on the load of the machine: other processes sharing the cores lower them.
+second, and the writer on ``--workers`` processes against one (the same images). The figures
+depend on the load of the machine: other processes sharing the cores lower them.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import trimesh
 
 from kipode.data.bop import BopDataset
 from kipode.data.crops import CropDataset
-from kipode.data.synthetic import random_rotation, write_dataset
+from kipode.data.synthetic import default_render_workers, random_rotation, write_dataset
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import OBJECT_NAMES, make_object
 from kipode.render import render
@@ -83,6 +84,19 @@ def bench_frames(repeats: int) -> None:
               f"{diff:>10.4f}")
 
 
+def bench_parallel_writer(n_images: int, workers: int) -> None:
+    """write_dataset with ``workers`` processes against one process, on the same images."""
+    objects = [make_object(n) for n in OBJECT_NAMES]
+    speed = {}
+    for w in (1, workers):
+        with tempfile.TemporaryDirectory() as root:
+            info = write_dataset(root, objects, n_images=n_images, seed=0, progress=False, workers=w)
+            speed[w] = info["images_per_second"]
+            print(f"write_dataset, {w} worker(s): {speed[w]:.2f} images/s ({n_images} images, "
+                  f"{info['seconds']:.1f} s, process start-up included)")
+    print(f"  {workers} workers: {speed[workers] / speed[1]:.2f}x one process")
+
+
 def bench_data(n_images: int) -> None:
     objects = [make_object(n) for n in OBJECT_NAMES]
     with tempfile.TemporaryDirectory() as root:
@@ -107,9 +121,16 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--images", type=int, default=20)
+    p.add_argument("--workers", type=int, default=default_render_workers(),
+                   help="processes for the parallel writer (default: the CPU count, at most 8)")
+    p.add_argument("--parallel-images", type=int, default=480,
+                   help="images for the parallel-writer comparison (default: 480; below "
+                        "kipode.data.synthetic.POOL_MIN_IMAGES the pool is not used)")
     args = p.parse_args()
     bench_frames(args.repeats)
     bench_data(args.images)
+    if args.workers > 1:
+        bench_parallel_writer(args.parallel_images, args.workers)
 
 
 if __name__ == "__main__":

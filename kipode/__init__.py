@@ -6,21 +6,49 @@ through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distributio
 ``evaluate``, ``calibration``, ``viz``, ``widgets``, and ``toy`` (the exactly solvable toy
 world of the first lessons). Equation numbers refer to Iversen, Haugaard and Buch, BMVC 2022.
 
-What the notebooks use most is re-exported here; the picture modules (``kipode.viz``,
-``kipode.widgets``) are imported on their own, so ``import kipode`` does not load ipywidgets.
+What the notebooks use most is re-exported here, imported on first use; so is every submodule
+(``kipode.so3``, ...), so ``import kipode`` itself loads nothing heavy.
 """
 
-from kipode._checks import ShapeError
-from kipode._env import quick_mode
-from kipode.camera import crop_intrinsics, crop_matrix, project, transform_points
-from kipode.checkpoint import load_model
-from kipode.distribution import RotationDistribution, refined_rotation_distribution, rotation_distribution
-from kipode.keypoints import farthest_point_sampling
-from kipode.likelihood import per_keypoint_log_likelihood, pose_log_likelihood
-from kipode.model import KeypointUNet, predict_log_heatmaps
-from kipode.objects import OBJECT_NAMES, default_objects, make_object
-from kipode.render import render, render_scene
-from kipode.so3 import geodesic_distance, healpix_grid, nearest, random_rotations
+import importlib
+
+# What ``import kipode`` offers, and the module each name lives in. The modules are imported on first
+# use (PEP 562), so ``import kipode`` stays cheap: a worker process that only renders images never loads
+# healpy, roma or torch.compile's machinery.
+_EXPORTS = {
+    "ShapeError": "kipode._checks",
+    "quick_mode": "kipode._env",
+    "crop_intrinsics": "kipode.camera", "crop_matrix": "kipode.camera", "project": "kipode.camera",
+    "transform_points": "kipode.camera",
+    "load_model": "kipode.checkpoint",
+    "RotationDistribution": "kipode.distribution", "refined_rotation_distribution": "kipode.distribution",
+    "rotation_distribution": "kipode.distribution",
+    "farthest_point_sampling": "kipode.keypoints",
+    "per_keypoint_log_likelihood": "kipode.likelihood", "pose_log_likelihood": "kipode.likelihood",
+    "KeypointUNet": "kipode.model", "predict_log_heatmaps": "kipode.model",
+    "OBJECT_NAMES": "kipode.objects", "default_objects": "kipode.objects", "make_object": "kipode.objects",
+    "render": "kipode.render", "render_scene": "kipode.render",
+    "geodesic_distance": "kipode.so3", "healpix_grid": "kipode.so3", "nearest": "kipode.so3",
+    "random_rotations": "kipode.so3",
+}
+_SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "render", "data",
+               "model", "checkpoint", "train", "evaluate", "calibration", "viz", "widgets", "toy")
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f"kipode.{name}")
+    else:
+        raise AttributeError(f"module 'kipode' has no attribute {name!r}")
+    globals()[name] = value  # the next access is a plain lookup
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS) | set(_SUBMODULES))
+
 
 __version__ = "0.1.0"
 

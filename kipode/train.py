@@ -277,7 +277,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-# ----------------------------------------------------------------------------- validation
+# ----------------------------------------------------------------------------- other runs' checkpoints
 
 
 def _check_same_network(meta: dict, path: Path, model: KeypointUNet, crop_size: int) -> None:
@@ -311,6 +311,9 @@ def init_from_checkpoint(model: KeypointUNet, path: str | Path, *, crop_size: in
             raise ValueError(f"{path}: object {i}'s keypoints differ from this run's")
     model.load_state_dict(ckpt["state_dict"])
     return meta
+
+
+# ----------------------------------------------------------------------------- validation
 
 
 def validate(model: KeypointUNet, items: Sequence[dict], keypoints: dict, *, recursion: int = 2,

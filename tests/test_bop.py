@@ -170,9 +170,12 @@ def test_resume_without_loss(tmp_path):
         write_dataset(part, OBJS, n_images=7, seed=3, **SMALL)
 
 
-def test_parallel_writer_writes_the_same_files(tmp_path):
+def test_parallel_writer_writes_the_same_files(tmp_path, monkeypatch):
     """workers=2 renders in two processes; every file (two scenes' worth, a resume included) is
     byte-identical to the single-process dataset's."""
+    import kipode.data.synthetic as synthetic
+
+    monkeypatch.setattr(synthetic, "POOL_MIN_IMAGES", 4)  # the pool even for these few images
     one, two = tmp_path / "one", tmp_path / "two"
     write_dataset(one, OBJS, n_images=10, seed=4, images_per_scene=4, write_depth=True, **SMALL)
     # two scenes of four images: on the pool; then the resume's last two images, in this process

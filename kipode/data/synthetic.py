@@ -48,12 +48,16 @@ from kipode.objects import ObjectModel, default_objects
 from kipode.render import random_light, render_scene
 
 __all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "random_background",
-           "random_rotation", "bbox_of_mask", "DEPTH_SCALE"]
+           "random_rotation", "bbox_of_mask", "DEPTH_SCALE", "POOL_MIN_IMAGES"]
 
 # YCB-V's intrinsics (BOP's camera_uw.json), the default camera, 640 x 480.
 YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
 DEPTH_SCALE = 0.1  # mm per depth unit, as in YCB-V's synthetic training data
 _SETTINGS_FILE = "kipode_synthetic.json"
+#: Fewer images than this to write in a scene are rendered in the calling process even when
+#: ``workers > 1``: the workers' start (imports, first-image caches) costs about 8 s on 2 cores, so
+#: there 2 workers were 0.80x one process on 120 images and 1.41x on 480 (break-even near 200).
+POOL_MIN_IMAGES = 200
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -284,18 +288,18 @@ def _worker_write(task: tuple[int, str, int]) -> tuple[int, list, list]:
 @contextmanager
 def _image_writer(job: _ImageJob, workers: int):
     """A function ``tasks -> iterator of results`` in task order: in this process when ``workers``
-    is 1 or there are fewer than two tasks per worker, else on a pool of ``workers`` processes
-    (each image is independent), started on first use and shut down on exit."""
+    is 1 or a call has fewer than :data:`POOL_MIN_IMAGES` tasks, else on a pool of ``workers``
+    processes (each image is independent), started on first use and shut down on exit."""
     pool = None
 
     def write(tasks):
         nonlocal pool
-        if workers <= 1 or len(tasks) < 2 * workers:
+        if workers <= 1 or len(tasks) < POOL_MIN_IMAGES:
             return (_write_one_image(job, g, Path(scene), im_id) for g, scene, im_id in tasks)
         if pool is None:
             # spawn, not fork: a forked child of a process that has used torch's or OpenCV's thread
-            # pools can deadlock in them (it did, in cv2.setNumThreads). Each worker imports kipode
-            # afresh, a few seconds, which is why small writes stay in this process.
+            # pools can deadlock in them (it did, in cv2.setNumThreads). Each worker imports kipode's
+            # renderer afresh, a few seconds, which is why small writes stay in this process.
             ctx = multiprocessing.get_context("spawn")
             pool = ctx.Pool(workers, initializer=_init_worker, initargs=(job,))
         return pool.imap(_worker_write, tasks, chunksize=2)
@@ -348,9 +352,11 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         flush_every: rewrite the JSON files (atomically) after this many new images.
         progress: show a tqdm progress bar and print a summary.
         workers: processes rendering in parallel (1: this process); about linear up to the
-            number of cores. Every image is drawn from its own seed, so the files are the same
-            for any number of workers. The workers are started with ``spawn``, so a script that
-            passes ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard.
+            number of cores, once the workers have started (a few seconds; scenes with fewer than
+            :data:`POOL_MIN_IMAGES` images to write stay in this process). Every image is drawn
+            from its own seed, so the files are the same for any number of workers. The workers
+            are started with ``spawn``, so a script that passes ``workers > 1`` needs the usual
+            ``if __name__ == "__main__":`` guard.
 
     Returns:
         dict with ``root``, ``split``, ``n_images``, ``n_written`` (this call), ``n_instances``,
