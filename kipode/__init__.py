@@ -7,7 +7,7 @@ through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distributio
 world of the first lessons). Equation numbers refer to Iversen, Haugaard and Buch, BMVC 2022.
 
 What the notebooks use most is re-exported here, imported on first use; so is every submodule
-(``kipode.so3``, ...), so ``import kipode`` itself loads nothing heavy.
+(``kipode.so3``, ...), so ``import kipode`` itself loads little (the renderer, torch and trimesh).
 """
 
 import importlib
@@ -15,6 +15,10 @@ import importlib
 # What ``import kipode`` offers, and the module each name lives in. The modules are imported on first
 # use (PEP 562), so ``import kipode`` stays cheap: a worker process that only renders images never loads
 # healpy, roma or torch.compile's machinery.
+#
+# ``render`` is the one name that is both a function and a submodule. Importing a submodule binds it
+# as an attribute of the package, which would shadow a lazily exported function of the same name, so
+# the renderer's two functions are imported here, eagerly (torch and trimesh, a few seconds).
 _EXPORTS = {
     "ShapeError": "kipode._checks",
     "quick_mode": "kipode._env",
@@ -27,12 +31,14 @@ _EXPORTS = {
     "per_keypoint_log_likelihood": "kipode.likelihood", "pose_log_likelihood": "kipode.likelihood",
     "KeypointUNet": "kipode.model", "predict_log_heatmaps": "kipode.model",
     "OBJECT_NAMES": "kipode.objects", "default_objects": "kipode.objects", "make_object": "kipode.objects",
-    "render": "kipode.render", "render_scene": "kipode.render",
     "geodesic_distance": "kipode.so3", "healpix_grid": "kipode.so3", "nearest": "kipode.so3",
     "random_rotations": "kipode.so3",
 }
 _SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "render", "data",
                "model", "checkpoint", "train", "evaluate", "calibration", "viz", "widgets", "toy")
+
+
+from kipode.render import render, render_scene  # noqa: E402 - see above
 
 
 def __getattr__(name: str):

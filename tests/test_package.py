@@ -10,22 +10,27 @@ import pytest
 import kipode
 
 
-def test_import_kipode_loads_nothing_heavy():
-    """``import kipode`` alone must not import torch, healpy or roma (a render worker, the CLI's
-    ``--help`` and a notebook's first cell all pay for what it loads)."""
-    code = ("import sys, kipode; heavy = [m for m in ('torch', 'healpy', 'roma', 'matplotlib') "
-            "if m in sys.modules]; print(','.join(heavy))")
+def test_import_kipode_loads_only_the_renderer():
+    """``import kipode`` alone must not import healpy, roma, torch._dynamo or matplotlib (a render
+    worker, the CLI's ``--help`` and a notebook's first cell all pay for what it loads)."""
+    code = ("import sys, kipode; heavy = [m for m in ('healpy', 'roma', 'torch._dynamo', 'matplotlib', "
+            "'kipode.so3', 'kipode.model') if m in sys.modules]; print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
 
 
 def test_every_exported_name_resolves_to_its_module():
+    import kipode.render  # noqa: F401 - binds the submodule; kipode.render must stay the function
+
+    eager = {"render": "kipode.render", "render_scene": "kipode.render"}
+    modules = dict(kipode._EXPORTS, **eager)
     for name in kipode.__all__:
         value = getattr(kipode, name)
         if name != "__version__":
-            assert value is getattr(sys.modules[kipode._EXPORTS[name]], name), name
+            assert value is getattr(sys.modules[modules[name]], name), name
+    assert callable(kipode.render) and kipode.render.__module__ == "kipode.render"
     assert kipode.so3 is sys.modules["kipode.so3"]  # submodules too, without an explicit import
-    assert set(kipode.__all__) - {"__version__"} == set(kipode._EXPORTS)
+    assert set(kipode.__all__) - {"__version__"} == set(modules)
     assert {"healpix_grid", "so3", "train"} <= set(dir(kipode))
 
 
