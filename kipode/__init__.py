@@ -34,8 +34,9 @@ _EXPORTS = {
     "geodesic_distance": "kipode.so3", "healpix_grid": "kipode.so3", "nearest": "kipode.so3",
     "random_rotations": "kipode.so3",
 }
-_SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "render", "data",
-               "model", "checkpoint", "train", "evaluate", "calibration", "viz", "widgets", "toy")
+# (not ``render``: that name is the function, bound below)
+_SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "data", "model",
+               "checkpoint", "train", "evaluate", "calibration", "viz", "widgets", "toy")
 
 
 from kipode.render import render, render_scene  # noqa: E402 - see above

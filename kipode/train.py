@@ -280,6 +280,11 @@ def _atomic_write_text(path: Path, text: str) -> None:
 # ----------------------------------------------------------------------------- other runs' checkpoints
 
 
+def _last_checkpoint(config: TrainConfig) -> Path:
+    """``<out>/last.pt``: the resume state :func:`fit` writes and ``resume=True`` continues from."""
+    return Path(config.out) / "last.pt"
+
+
 def _check_same_network(meta: dict, path: Path, model: KeypointUNet, crop_size: int) -> None:
     """Raise a ``ValueError`` naming ``path`` unless its checkpoint has ``model``'s architecture,
     objects and crop size."""
@@ -466,7 +471,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
                "entropy_floor": model.n_keypoints * math.log(2 * math.pi * math.e * sigma**2),
                "train_images_per_s": None, "infer_images_per_s": None, "seconds": 0.0}
     step = epoch = step_in_epoch = 0
-    last_path = out / "last.pt"
+    last_path = _last_checkpoint(config)
     args_json = json.loads(json.dumps(dataclasses.asdict(config), default=str))
 
     if config.resume and last_path.is_file():
@@ -788,8 +793,8 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     if config.pretrained:
         load_imagenet_weights(model, config.pretrained)
     if config.init:
-        if config.resume and (Path(config.out) / "last.pt").is_file():
-            log(f"init: {config.init} is not used, the run resumes from {config.out}/last.pt")
+        if config.resume and _last_checkpoint(config).is_file():
+            log(f"init: {config.init} is not used, the run resumes from {_last_checkpoint(config)}")
         else:
             init_meta = init_from_checkpoint(model, config.init, crop_size=config.crop_size,
                                              keypoints=keypoints)

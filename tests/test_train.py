@@ -266,6 +266,10 @@ def test_cli_init_fine_tunes_a_model(tmp_path, capsys):
     assert f"init: weights from {first / 'model.pt'}" in capsys.readouterr().err
     _, meta = load_model(second / "model.pt")
     assert meta["args"]["init"] == str(first / "model.pt")
+    # Resuming the fine-tuned run takes its own last.pt, not the init weights again.
+    again = ["train", "--quick", "--out", str(second), "--init", str(first / "model.pt"), "--resume"]
+    assert main(again) == 0
+    assert f"is not used, the run resumes from {second / 'last.pt'}" in capsys.readouterr().err
 
 
 def test_cli_errors(tmp_path, capsys):
