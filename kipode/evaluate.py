@@ -65,6 +65,7 @@ __all__ = [
     "coverage",
     "symmetric_mass",
     "oracle_log_heatmaps",
+    "symmetric_oracle_log_heatmaps",
     "parse_approx",
     "approx_label",
     "EvalCase",
@@ -245,6 +246,69 @@ def oracle_log_heatmaps(keypoints_2d, size: int, sigma: float = 1.0) -> torch.Te
     logits = -(dv[..., :, None] + du[..., None, :]) / (2.0 * sigma**2)  # (*, N, r, r) [v, u]
     flat = logits.reshape(*logits.shape[:-2], size * size)
     return torch.log_softmax(flat, dim=-1).reshape(logits.shape)
+
+
+def symmetric_oracle_log_heatmaps(keypoints, R, t, K, symmetries, size: int, sigma: float = 1.0,
+                                  centre=None) -> torch.Tensor:
+    """Log-heatmaps of a perfect network that cannot tell the symmetric poses apart.
+
+    An object symmetry ``S`` makes the pose ``R S`` look exactly like ``R``, so a network honest
+    to the image has, for keypoint ``i``, the equal mixture over the symmetries of Gaussians at
+    the keypoint moved by each of them (the paper's Fig. 1: two peaks for the clamp, ellipses
+    for a surface of revolution):
+
+    ``p(k_i | I) = (1/|S|) sum_S N(k_i; proj(R (S (K_i - c) + c) + t), sigma^2)``,
+
+    with ``c`` a point on the symmetry axes (``centre``). With the identity alone it equals
+    :func:`oracle_log_heatmaps` at the true projections. Every channel is normalised (a mixture
+    of normalised heatmaps).
+
+    Args:
+        keypoints: object-frame keypoints ``K_i``, metres, shape ``(N, 3)``.
+        R: the true rotation ``cam_R_obj``, shape ``(3, 3)``.
+        t: the true translation, metres, shape ``(3,)``.
+        K: the crop's intrinsics, shape ``(3, 3)``.
+        symmetries: the rotations ``S`` to mix over, identity included, shape ``(S, 3, 3)``
+            (e.g. ``ObjectModel.symmetries()``; a continuous symmetry as its sampled turns).
+        size: the crop side ``r`` in pixels.
+        sigma: the Gaussians' width in pixels, positive.
+        centre: a point ``c`` on the symmetry axes, object frame, metres, shape ``(3,)``
+            (default: the origin, where kipode's procedural objects have their axes).
+
+    Returns:
+        ``(N, r, r)`` log-heatmaps (``[i, v, u]``) in the dtype of ``keypoints`` (float32 for
+        integer input).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 16], [0, 100.0, 16], [0, 0, 1]], dtype=torch.float64)
+        >>> half_turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+        >>> S = torch.stack([torch.eye(3, dtype=torch.float64), half_turn])
+        >>> kp = torch.tensor([[0.05, 0.0, 0.0]], dtype=torch.float64)
+        >>> h = symmetric_oracle_log_heatmaps(kp, torch.eye(3), torch.tensor([0.0, 0, 1]), K, S, size=32)
+        >>> [round(float(h[0, 16, u].exp()), 3) for u in (11, 16, 21)]  # two peaks, 5 px either side
+        [0.08, 0.0, 0.08]
+    """
+    from kipode.camera import project, transform_points
+
+    kp = as_tensor(keypoints, "keypoints")
+    if not kp.is_floating_point():
+        kp = kp.to(torch.get_default_dtype())
+    check_shape(kp, (None, 3), "keypoints")
+    check_finite(kp, "keypoints")
+    Rm = as_tensor(R, "R", dtype=kp.dtype)
+    check_shape(Rm, (3, 3), "R")
+    tv = as_tensor(t, "t", dtype=kp.dtype)
+    check_shape(tv, (3,), "t")
+    S = as_tensor(symmetries, "symmetries", dtype=kp.dtype)
+    check_shape(S, (None, 3, 3), "symmetries")
+    if S.shape[0] == 0:
+        raise ValueError("symmetries: empty; pass at least the identity")
+    c = kp.new_zeros(3) if centre is None else as_tensor(centre, "centre", dtype=kp.dtype)
+    check_shape(c, (3,), "centre")
+    moved = (kp - c) @ S.transpose(-1, -2) + c  # (S, N, 3): S (K_i - c) + c
+    uv = project(transform_points(Rm, tv, moved), K)  # (S, N, 2) crop pixels
+    log_h = oracle_log_heatmaps(uv, size, sigma)  # (S, N, r, r), each channel normalised
+    return torch.logsumexp(log_h, dim=0) - math.log(S.shape[0])  # (N, r, r): the equal mixture
 
 
 def parse_approx(value) -> str | float:
@@ -636,6 +700,23 @@ def _object_symmetries(names: Mapping[int, str]) -> dict[int, torch.Tensor]:
     return {i: make_object(n).symmetries() for i, n in names.items() if n in OBJECT_NAMES}
 
 
+#: Turns about a continuous symmetry axis in the symmetric oracle's mixture: 2 degree steps keep
+#: its ellipses smooth (neighbouring Gaussians < 1 px apart on a 64 px crop).
+ORACLE_TURNS = 180
+
+
+def _oracle_mixtures() -> dict[int, torch.Tensor]:
+    """obj_id -> the symmetries the CLI's symmetric oracle mixes over (symmetric objects only)."""
+    from kipode.objects import OBJECT_NAMES, make_object
+
+    out = {}
+    for i, name in enumerate(OBJECT_NAMES):
+        S = make_object(name).symmetries(n_continuous=ORACLE_TURNS)
+        if S.shape[0] > 1:
+            out[i + 1] = S
+    return out
+
+
 def _item_value(item, key):
     if isinstance(item, Mapping):
         if key not in item:
@@ -653,6 +734,7 @@ def make_cases(
     oracle_sigma: float = 1.0,
     names: Mapping[int, str] | None = None,
     symmetries: Mapping[int, torch.Tensor] | None = None,
+    oracle_symmetries: Mapping[int, torch.Tensor | tuple] | None = None,
     batch_size: int = 16,
     progress: bool = True,
 ) -> list[EvalCase]:
@@ -668,6 +750,10 @@ def make_cases(
         oracle_sigma: width in pixels of the oracle's Gaussians.
         names: obj_id -> name (the procedural objects' names by default, ``obj_<id>`` else).
         symmetries: obj_id -> ``(S, 3, 3)`` (the procedural objects' own by default).
+        oracle_symmetries: with ``model=None``, obj_id -> the symmetries ``(S, 3, 3)`` to mix
+            the oracle's Gaussians over (:func:`symmetric_oracle_log_heatmaps`: a perfect network
+            that cannot tell the symmetric poses apart), or a pair ``(symmetries, centre)`` when
+            the axes miss the object's origin; objects not listed get one Gaussian per keypoint.
         batch_size: crops per forward pass of the model.
         progress: show a tqdm bar.
 
@@ -678,6 +764,11 @@ def make_cases(
         raise ValueError(f"images_per_object: must be a positive int, got {images_per_object!r}")
     names = dict(_object_names() if names is None else names)
     symmetries = dict(_object_symmetries(names) if symmetries is None else symmetries)
+    if oracle_symmetries is not None and model is not None:
+        raise ValueError("oracle_symmetries: only for the oracle (model=None); "
+                         "a model draws its own heatmaps")
+    mixtures = {int(oid): (v if isinstance(v, tuple) else (v, None))
+                for oid, v in (oracle_symmetries or {}).items()}
     counts: dict[int, int] = {}
     pending: list[dict] = []
     cases: list[EvalCase] = []
@@ -687,6 +778,10 @@ def make_cases(
             return
         if model is None:
             heat = [oracle_log_heatmaps(p["keypoints_2d"], p["image"].shape[-1], oracle_sigma)
+                    if p["obj_id"] not in mixtures else
+                    symmetric_oracle_log_heatmaps(p["keypoints"], p["R"], p["t"], p["K"],
+                                                  mixtures[p["obj_id"]][0], p["image"].shape[-1],
+                                                  oracle_sigma, centre=mixtures[p["obj_id"]][1])
                     for p in pending]
         else:
             from kipode.model import predict_log_heatmaps
@@ -911,6 +1006,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     parser.add_argument("--oracle", type=float, default=None, metavar="SIGMA_PX",
                         help="use Gaussian heatmaps of this width (pixels) around the true keypoints "
                              "instead of a model: an ideal-network reference and a smoke test")
+    parser.add_argument("--oracle-symmetric", action="store_true",
+                        help="with --oracle: mix each keypoint's Gaussian over the object's symmetries "
+                             "(the clamp's half turn, the bowl's turns about its axis): a perfect network "
+                             "that cannot tell the symmetric poses apart")
     parser.add_argument("--dataset", default="synthetic",
                         help="'synthetic' (a fresh test set made from --seed, cached under build/cache) "
                              "or the root of a BOP dataset (default: %(default)s)")
@@ -951,6 +1050,8 @@ def run_cli(args: argparse.Namespace) -> int:
         raise ValueError(f"--images-per-object: must be positive, got {args.images_per_object}")
     if args.oracle is not None and args.checkpoint is not None:
         raise ValueError("--oracle, --checkpoint: give one of them (the oracle needs no model)")
+    if args.oracle_symmetric and args.oracle is None:
+        raise ValueError("--oracle-symmetric: needs --oracle SIGMA_PX (it shapes the oracle's heatmaps)")
     if args.oracle is not None and not args.oracle > 0:
         raise ValueError(f"--oracle: the Gaussians' width must be a positive number of pixels, "
                          f"got {args.oracle}")
@@ -959,7 +1060,7 @@ def run_cli(args: argparse.Namespace) -> int:
         model, meta = None, None
         keypoints = default_keypoints()
         crop_size = 64
-        source = f"oracle heatmaps (sigma {args.oracle:g} px)"
+        source = f"{'symmetric ' if args.oracle_symmetric else ''}oracle heatmaps (sigma {args.oracle:g} px)"
     else:
         from kipode.checkpoint import load_model
 
@@ -984,6 +1085,7 @@ def run_cli(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     cases = make_cases(crops, keypoints, model=model, images_per_object=args.images_per_object,
                        oracle_sigma=args.oracle if args.oracle is not None else 1.0,
+                       oracle_symmetries=_oracle_mixtures() if args.oracle_symmetric else None,
                        names=_names_from_meta(meta), progress=progress)
     t_heat = time.perf_counter() - t1
     result = evaluate_cases(cases, recursion=args.recursion, approx=approx, seed=args.seed,

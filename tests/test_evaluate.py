@@ -18,6 +18,7 @@ from kipode.evaluate import (
     oracle_log_heatmaps,
     parse_approx,
     symmetric_mass,
+    symmetric_oracle_log_heatmaps,
     uniform_ll,
     upper_bound,
 )
@@ -110,6 +111,68 @@ def test_oracle_heatmaps_reject_bad_input():
         oracle_log_heatmaps(torch.zeros(4, 2), size=8, sigma=0.0)
     with pytest.raises(ValueError, match="finite"):
         oracle_log_heatmaps(torch.full((4, 2), float("nan")), size=8)
+
+
+_K_SYM = torch.tensor([[200.0, 0, 31.5], [0, 200.0, 31.5], [0, 0, 1]], dtype=torch.float64)
+
+
+def _turns_about_z(n):
+    from kipode.so3 import rotvec_to_rotmat
+
+    phi = torch.arange(n, dtype=torch.float64) * (2 * math.pi / n)
+    return rotvec_to_rotmat(torch.stack([0 * phi, 0 * phi, phi], -1))  # (n, 3, 3), identity first
+
+
+def test_symmetric_oracle_with_the_identity_is_the_plain_oracle():
+    from kipode.camera import project, transform_points
+    from kipode.so3 import random_rotations
+
+    g = torch.Generator().manual_seed(3)
+    kp = (torch.rand(5, 3, generator=g, dtype=torch.float64) - 0.5) * 0.05
+    R = random_rotations(1, generator=g, dtype=torch.float64)[0]
+    t = torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+    identity = torch.eye(3, dtype=torch.float64)[None]
+    h = symmetric_oracle_log_heatmaps(kp, R, t, _K_SYM, identity, size=64, sigma=1.5)
+    plain = oracle_log_heatmaps(project(transform_points(R, t, kp), _K_SYM), 64, 1.5)
+    torch.testing.assert_close(h, plain)
+    # a keypoint on the symmetry axis is fixed by every turn: its heatmap stays one Gaussian, for an
+    # axis through any point c (here c = kp[0], axis parallel to z)
+    h_turns = symmetric_oracle_log_heatmaps(kp, R, t, _K_SYM, _turns_about_z(8), size=64, sigma=1.5,
+                                            centre=kp[0])
+    torch.testing.assert_close(h_turns[0], plain[0])
+    assert not torch.allclose(h_turns[1], plain[1])
+
+
+def test_symmetric_oracle_splits_a_half_turn_into_two_peaks_and_a_turn_into_a_ring():
+    t = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    kp = torch.tensor([[0.05, 0.0, 0.0]], dtype=torch.float64)  # 10 px right of the axis at this depth
+    eye = torch.eye(3, dtype=torch.float64)
+    h2 = symmetric_oracle_log_heatmaps(kp, eye, t, _K_SYM, _turns_about_z(2), size=64, sigma=1.0)[0].exp()
+    torch.testing.assert_close(h2.sum(), torch.tensor(1.0, dtype=torch.float64))
+    left, right = h2[:, :32].sum(), h2[:, 32:].sum()  # peaks at u = 41.5 and u = 21.5
+    assert abs(float(left) - 0.5) < 1e-6 and abs(float(right) - 0.5) < 1e-6
+    # the camera looks down the axis, so the turns trace a circle of 10 px around the crop's centre
+    ring = symmetric_oracle_log_heatmaps(kp, eye, t, _K_SYM, _turns_about_z(180), size=64, sigma=1.0)[0].exp()
+    px = torch.arange(64, dtype=torch.float64) - 31.5
+    radius = (px[:, None] ** 2 + px[None, :] ** 2).sqrt()  # [v, u]
+    mean_radius = float((ring * radius).sum())
+    assert abs(mean_radius - 10.0) < 0.1
+    quadrants = [float(ring[:32, :32].sum()), float(ring[:32, 32:].sum()), float(ring[32:, :32].sum()),
+                 float(ring[32:, 32:].sum())]
+    assert max(abs(q - 0.25) for q in quadrants) < 1e-3
+
+
+def test_symmetric_oracle_rejects_bad_input():
+    eye, t = torch.eye(3), torch.tensor([0.0, 0.0, 1.0])
+    kp = torch.tensor([[0.01, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="symmetries: empty"):
+        symmetric_oracle_log_heatmaps(kp, eye, t, _K_SYM, torch.zeros(0, 3, 3), size=16)
+    with pytest.raises(ShapeError, match="keypoints"):
+        symmetric_oracle_log_heatmaps(kp[:, :2], eye, t, _K_SYM, eye[None], size=16)
+    with pytest.raises(ShapeError, match="centre"):
+        symmetric_oracle_log_heatmaps(kp, eye, t, _K_SYM, eye[None], size=16, centre=torch.zeros(2))
+    with pytest.raises(ValueError, match="sigma"):
+        symmetric_oracle_log_heatmaps(kp, eye, t, _K_SYM, eye[None], size=16, sigma=-1.0)
 
 
 # ----------------------------------------------------------------------------- known distributions
@@ -335,13 +398,25 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
     # the same protocol through the Python API, on the crop dataset the command builds
     from kipode.data.bop import BopDataset
     from kipode.data.crops import CropDataset
-    from kipode.evaluate import default_keypoints, evaluate_model
+    from kipode.evaluate import default_keypoints, evaluate_model, make_cases
 
     kp = default_keypoints()
     crops = CropDataset(BopDataset(root, split="test"), kp, crop_size=64, seed=1)
     res = evaluate_model(None, None, crops, images_per_object=2, recursion=1, keypoints=kp, oracle_sigma=2.0,
                          translation_steps=3, seed=1, progress=False)
     assert res.to_json()["objects"]["box"]["mean_ll"] == pytest.approx(js["objects"]["box"]["mean_ll"])
+    # the symmetric oracle: the box (no symmetry) scores the same, the clamp's mass is split over its twin
+    rc = main(["evaluate", "--oracle", "2", "--oracle-symmetric", "--dataset", str(root),
+               "--images-per-object", "2", "--recursion", "1", "--seed", "1", "--translation-steps", "3",
+               "--json", str(out), "--no-progress"])
+    assert rc == 0 and "symmetric oracle heatmaps" in capsys.readouterr().out
+    sym = json.loads(out.read_text())["objects"]
+    assert sym["box"]["mean_ll"] == pytest.approx(js["objects"]["box"]["mean_ll"])
+    assert sym["clamp"]["mean_ll"] < js["objects"]["clamp"]["mean_ll"]
+    assert main(["evaluate", "--oracle-symmetric", "--dataset", str(root), "--no-progress"]) == 2
+    assert "--oracle-symmetric: needs --oracle" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="oracle_symmetries: only for the oracle"):
+        make_cases(crops, kp, model=object(), oracle_symmetries={2: torch.eye(3)[None]}, progress=False)
     assert main(["evaluate", "--oracle", "2", "--dataset", str(tmp_path / "missing"), "--no-progress"]) == 2
     assert "missing" in capsys.readouterr().err
     assert main(["evaluate", "--oracle", "2", "--dataset", str(root), "--approx", "mixed"]) == 2
