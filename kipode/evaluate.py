@@ -694,10 +694,10 @@ def _object_names() -> dict[int, str]:
     return {i + 1: n for i, n in enumerate(OBJECT_NAMES)}
 
 
-def _object_symmetries(names: Mapping[int, str]) -> dict[int, torch.Tensor]:
+def _object_symmetries(names: Mapping[int, str], n_continuous: int | None = None) -> dict[int, torch.Tensor]:
     from kipode.objects import OBJECT_NAMES, make_object
 
-    return {i: make_object(n).symmetries() for i, n in names.items() if n in OBJECT_NAMES}
+    return {i: make_object(n).symmetries(n_continuous) for i, n in names.items() if n in OBJECT_NAMES}
 
 
 #: Turns about a continuous symmetry axis in the symmetric oracle's mixture: 2 degree steps keep
@@ -707,14 +707,7 @@ ORACLE_TURNS = 180
 
 def _oracle_mixtures() -> dict[int, torch.Tensor]:
     """obj_id -> the symmetries the CLI's symmetric oracle mixes over (symmetric objects only)."""
-    from kipode.objects import OBJECT_NAMES, make_object
-
-    out = {}
-    for i, name in enumerate(OBJECT_NAMES):
-        S = make_object(name).symmetries(n_continuous=ORACLE_TURNS)
-        if S.shape[0] > 1:
-            out[i + 1] = S
-    return out
+    return {i: S for i, S in _object_symmetries(_object_names(), ORACLE_TURNS).items() if S.shape[0] > 1}
 
 
 def _item_value(item, key):
