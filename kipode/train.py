@@ -52,6 +52,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from kipode._env import quick_mode
 from kipode.checkpoint import keypoints_from_meta, load_checkpoint, model_metadata, save_checkpoint
+from kipode.data.crops import target_entropy
 from kipode.model import KeypointUNet, heatmap_loss, load_imagenet_weights, predict_log_heatmaps
 
 __all__ = [
@@ -467,8 +468,8 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     names = names or {}
     sigma = float(config.sigma)
     history = {"train": [], "val": [], "val_recursion": config.val_recursion,
-               # Entropy of a (discretised) 2-D Gaussian of std sigma, summed over the keypoints.
-               "entropy_floor": model.n_keypoints * math.log(2 * math.pi * math.e * sigma**2),
+               # Entropy of the discretised 2-D Gaussian targets, summed over the keypoints.
+               "entropy_floor": target_entropy(sigma, model.n_keypoints),
                "train_images_per_s": None, "infer_images_per_s": None, "seconds": 0.0}
     step = epoch = step_in_epoch = 0
     last_path = _last_checkpoint(config)
@@ -809,12 +810,21 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
 
 def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Path:
     """Copy a trained ``model.pt`` to ``dst`` (optionally float16), with ``<stem>_loss_curve.png`` and
-    ``<stem>_history.json`` beside it."""
+    ``<stem>_history.json`` beside it.
+
+    The history's ``entropy_floor`` is recomputed from the metadata's ``sigma`` with
+    :func:`~kipode.data.crops.target_entropy`, so that runs whose record holds the continuous
+    ``N log(2 pi e sigma^2)`` (what ``fit`` wrote until December 2026: far too low for targets narrower
+    than half a pixel) are shipped with the exact floor.
+    """
     from kipode.checkpoint import load_model
 
     dst = Path(dst)
     model, meta = load_model(src)
-    history = meta.get("history", {})
+    history = dict(meta.get("history", {}))
+    if "sigma" in meta and "entropy_floor" in history:
+        history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)
+        meta = dict(meta, history=history)
     save_checkpoint(dst, model, meta, half=half)
     plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"))
     _atomic_write_text(dst.with_name(f"{dst.stem}_history.json"), json.dumps(history, indent=1))

@@ -18,7 +18,7 @@ from kipode.data.augment import (
     photometric,
     random_gamma,
 )
-from kipode.data.crops import CropDataset, _warp, crop_box, crop_record, gaussian_heatmaps
+from kipode.data.crops import CropDataset, _warp, crop_box, crop_record, gaussian_heatmaps, target_entropy
 from kipode.data.synthetic import random_background, random_rotation
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import make_object
@@ -128,6 +128,37 @@ def test_far_outside_keypoint_has_no_nan():
     h = gaussian_heatmaps(torch.tensor([[500.0, -300.0]]), 16)
     assert torch.isfinite(h).all() and h.sum() == pytest.approx(1.0)
     assert int(h[0].flatten().argmax()) == 15  # the nearest corner: row 0, column 15
+
+
+@pytest.mark.parametrize("sigma", [1.0, 1.5, 3.0])
+def test_target_entropy_is_the_continuous_one_for_wide_targets(sigma):
+    # At a pixel pitch well below sigma the discretised Gaussian's entropy is log(2 pi e sigma^2).
+    assert target_entropy(sigma, 16) == pytest.approx(16 * np.log(2 * np.pi * np.e * sigma**2), rel=1e-6)
+
+
+@pytest.mark.parametrize("sigma", [0.15, 0.25, 0.5])
+def test_target_entropy_is_the_mean_entropy_of_the_targets(sigma):
+    # Monte Carlo over keypoints at uniform sub-pixel positions, away from the border.
+    rng = np.random.default_rng(3)
+    pts = torch.from_numpy(rng.uniform(12.0, 20.0, (4000, 2)))
+    h = gaussian_heatmaps(pts, 32, sigma=sigma).double()  # (4000, 32, 32)
+    entropies = -(h * torch.log(h.clamp_min(1e-300))).sum((-1, -2))
+    stderr = float(entropies.std()) / np.sqrt(len(entropies))
+    assert target_entropy(sigma) == pytest.approx(float(entropies.mean()), abs=4 * stderr + 1e-4)
+
+
+def test_target_entropy_falls_to_zero_with_sigma():
+    values = [target_entropy(s) for s in (0.02, 0.1, 0.25, 0.5, 1.0)]
+    assert values[0] < 1e-3 and all(a < b for a, b in zip(values, values[1:]))
+    assert target_entropy(0.2) > np.log(2 * np.pi * np.e * 0.2**2)  # where the continuous formula fails
+
+
+@pytest.mark.parametrize("bad", [{"sigma": 0.0}, {"sigma": float("nan")}, {"sigma": 1.0, "n_keypoints": 0},
+                                 {"sigma": 1.0, "samples": 0}])
+def test_target_entropy_rejects_bad_arguments(bad):
+    name = next(k for k in ("n_keypoints", "samples") if k in bad) if len(bad) > 1 else "sigma"
+    with pytest.raises(ValueError, match=name):
+        target_entropy(**bad)
 
 
 def test_area_shrinking_matches_inter_area():

@@ -16,13 +16,15 @@ import torch
 from torch.utils.data import Dataset
 
 from kipode.__main__ import main
-from kipode.checkpoint import load_checkpoint, load_model
+from kipode.checkpoint import load_checkpoint, load_model, save_checkpoint
+from kipode.data.crops import target_entropy
 from kipode.model import KeypointUNet
 from kipode.train import (
     TrainConfig,
     _lr_factor,
     _rng_state,
     _set_rng_state,
+    export_model,
     fit,
     init_from_checkpoint,
     validate,
@@ -171,6 +173,28 @@ def test_records_and_exported_model(tmp_path):
     lines = []
     fit(_net(), data, _config(tmp_path, epochs=2, resume=True), keypoints=data.keypoints, log=lines.append)
     assert any("nothing to do" in line for line in lines)
+
+
+def test_export_model_ships_the_weights_records_and_exact_floor(tmp_path):
+    data = FakeCrops(8)  # the targets' width does not matter here, only the recorded sigma
+    fit(_net(), data, _config(tmp_path, epochs=1, sigma=0.25), keypoints=data.keypoints, log=_quiet)
+    src = tmp_path / "run" / "model.pt"
+    ckpt = load_checkpoint(src)
+    assert ckpt["meta"]["history"]["entropy_floor"] == pytest.approx(target_entropy(0.25, N_KP))
+    # A record written by an older fit, with the continuous formula (negative here), gets the exact floor.
+    model, meta = load_model(src)
+    meta["history"]["entropy_floor"] = N_KP * math.log(2 * math.pi * math.e * 0.25**2)
+    save_checkpoint(src, model, meta)
+    dst = export_model(src, tmp_path / "ship" / "small.pt", half=True)
+    shipped, shipped_meta = load_model(dst)
+    for k, v in model.state_dict().items():
+        assert torch.allclose(shipped.state_dict()[k].float(), v.float(), rtol=1e-3, atol=1e-3), k
+    record = json.loads((tmp_path / "ship" / "small_history.json").read_text())
+    floor = target_entropy(0.25, N_KP)
+    assert record["entropy_floor"] == pytest.approx(floor) and floor > 0
+    assert shipped_meta["history"]["entropy_floor"] == record["entropy_floor"]
+    assert record["train"] == meta["history"]["train"]
+    assert (tmp_path / "ship" / "small_loss_curve.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_resume_refuses_another_architecture(tmp_path):

@@ -31,6 +31,8 @@ Example:
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import torch
@@ -40,7 +42,7 @@ from kipode._checks import as_tensor, check_shape
 from kipode.camera import crop_matrix
 from kipode.data.augment import photometric
 
-__all__ = ["crop_box", "crop_record", "gaussian_heatmaps", "CropDataset"]
+__all__ = ["crop_box", "crop_record", "gaussian_heatmaps", "target_entropy", "CropDataset"]
 
 
 def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
@@ -79,6 +81,45 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
 
     wu, wv = softmax_1d(p[..., 0:1]), softmax_1d(p[..., 1:2])
     return torch.from_numpy((wv[..., :, None] * wu[..., None, :]).astype(np.float32))  # (*, N, r, r), [v, u]
+
+
+def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) -> float:
+    """The entropy of :func:`gaussian_heatmaps` targets, in nats: the floor of the loss (Eq. 7).
+
+    A target on the pixel grid is a *discretised* Gaussian, whose entropy depends on where the
+    keypoint falls inside its pixel and tends to 0 (one pixel holds all the mass) as ``sigma`` shrinks;
+    the continuous ``log(2 pi e sigma^2)`` is only right for ``sigma`` of about 0.5 px and more (and
+    is negative below 0.24 px). This averages the exact entropy over keypoints placed uniformly
+    inside a pixel, far from the crop's border.
+
+    Args:
+        sigma: the Gaussian's standard deviation in pixels (> 0).
+        n_keypoints: N; the targets of N keypoints hold N times the entropy of one.
+        samples: sub-pixel offsets per axis averaged over (midpoint rule).
+
+    Returns:
+        ``N * E[H(target)]`` in nats.
+
+    Example:
+        >>> import math
+        >>> round(target_entropy(1.0), 4), round(math.log(2 * math.pi * math.e), 4)  # close at 1 px
+        (2.8379, 2.8379)
+        >>> round(target_entropy(0.25), 3), round(math.log(2 * math.pi * math.e * 0.25**2), 3)
+        (0.411, 0.065)
+    """
+    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma: must be a positive number of pixels, got {sigma!r}")
+    if not isinstance(n_keypoints, int) or n_keypoints < 1:
+        raise ValueError(f"n_keypoints: must be a positive int, got {n_keypoints!r}")
+    if not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples: must be a positive int, got {samples!r}")
+    half = int(math.ceil(10 * sigma)) + 1  # beyond 10 sigma the weights underflow against the peak
+    g = np.arange(-half, half + 1, dtype=np.float64)
+    offsets = (np.arange(samples) + 0.5) / samples  # (S,) keypoint position inside its pixel
+    logit = -((g[None] - offsets[:, None]) ** 2) / (2 * sigma**2)  # (S, G)
+    log_w = logit - np.logaddexp.reduce(logit, axis=-1, keepdims=True)
+    h_axis = -(np.exp(log_w) * log_w).sum(-1).mean()  # one axis; the 2-D target is u times v
+    return float(n_keypoints * 2 * h_axis)
 
 
 def _xywh_to_edges(bbox) -> np.ndarray:
