@@ -107,7 +107,9 @@ class TrainConfig:
         workers: DataLoader worker processes.
         augment: the paper's training augmentations.
         n_keypoints: keypoints per object (paper: 16).
-        sigma: standard deviation of the target Gaussians in pixels (paper: 1).
+        sigma: standard deviation of the target Gaussians in pixels (paper: 1). Its blur stays in the
+            heatmaps and so in the pose distribution: on 64 px crops 0.25 scored higher
+            (data/models/README.md).
         pretrained: a local torchvision ``resnet18`` state_dict for the encoder (width 1 only).
         init: a kipode checkpoint (``model.pt``) whose weights the run starts from (fine-tuning,
             e.g. on more data); the optimizer and learning-rate schedule start afresh.
