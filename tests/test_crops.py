@@ -153,10 +153,10 @@ def test_target_entropy_falls_to_zero_with_sigma():
     assert target_entropy(0.2) > np.log(2 * np.pi * np.e * 0.2**2)  # where the continuous formula fails
 
 
-@pytest.mark.parametrize("bad", [{"sigma": 0.0}, {"sigma": float("nan")}, {"sigma": 1.0, "n_keypoints": 0},
-                                 {"sigma": 1.0, "samples": 0}])
-def test_target_entropy_rejects_bad_arguments(bad):
-    name = next(k for k in ("n_keypoints", "samples") if k in bad) if len(bad) > 1 else "sigma"
+@pytest.mark.parametrize(("bad", "name"), [({"sigma": 0.0}, "sigma"), ({"sigma": float("nan")}, "sigma"),
+                                           ({"sigma": 1.0, "n_keypoints": 0}, "n_keypoints"),
+                                           ({"sigma": 1.0, "samples": 0}, "samples")])
+def test_target_entropy_rejects_bad_arguments(bad, name):
     with pytest.raises(ValueError, match=name):
         target_entropy(**bad)
 

@@ -45,6 +45,17 @@ from kipode.data.augment import photometric
 __all__ = ["crop_box", "crop_record", "gaussian_heatmaps", "target_entropy", "CropDataset"]
 
 
+def _gaussian_weights_1d(x: np.ndarray, grid: np.ndarray, sigma: float) -> np.ndarray:
+    """One axis of a target: the softmax of ``-(grid - x)^2 / (2 sigma^2)`` over ``grid``.
+
+    ``x`` ``(..., 1)`` positions and ``grid`` ``(G,)`` pixel centres, in pixels (float64); returns
+    ``(..., G)`` weights summing to 1 along the last axis.
+    """
+    logit = -((grid - x) ** 2) / (2 * sigma**2)
+    e = np.exp(logit - logit.max(-1, keepdims=True))
+    return e / e.sum(-1, keepdims=True)
+
+
 def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
     """Gaussian heatmaps at 2-D points, each normalised to sum 1 over an ``size x size`` grid.
 
@@ -73,13 +84,8 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
     # torch's thread pool makes such tiny ops slow on a busy machine.
     p = pts.numpy().astype(np.float64)
     g = np.arange(size, dtype=np.float64)
-
-    def softmax_1d(x):  # (*, N, 1) -> (*, N, r)
-        logit = -((g - x) ** 2) / (2 * sigma**2)
-        e = np.exp(logit - logit.max(-1, keepdims=True))
-        return e / e.sum(-1, keepdims=True)
-
-    wu, wv = softmax_1d(p[..., 0:1]), softmax_1d(p[..., 1:2])
+    wu = _gaussian_weights_1d(p[..., 0:1], g, sigma)  # (*, N, r)
+    wv = _gaussian_weights_1d(p[..., 1:2], g, sigma)
     return torch.from_numpy((wv[..., :, None] * wu[..., None, :]).astype(np.float32))  # (*, N, r, r), [v, u]
 
 
@@ -113,12 +119,12 @@ def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) ->
         raise ValueError(f"n_keypoints: must be a positive int, got {n_keypoints!r}")
     if not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples: must be a positive int, got {samples!r}")
-    half = int(math.ceil(10 * sigma)) + 1  # beyond 10 sigma the weights underflow against the peak
+    half = int(math.ceil(10 * sigma)) + 1  # beyond 10 sigma the weights (< e^-50 of the peak) add nothing
     g = np.arange(-half, half + 1, dtype=np.float64)
     offsets = (np.arange(samples) + 0.5) / samples  # (S,) keypoint position inside its pixel
-    logit = -((g[None] - offsets[:, None]) ** 2) / (2 * sigma**2)  # (S, G)
-    log_w = logit - np.logaddexp.reduce(logit, axis=-1, keepdims=True)
-    h_axis = -(np.exp(log_w) * log_w).sum(-1).mean()  # one axis; the 2-D target is u times v
+    w = _gaussian_weights_1d(offsets[:, None], g, sigma)  # (S, G), the same weights as the targets'
+    # 0 log 0 = 0: for sigma well below a pixel the weights next to the peak underflow to exactly 0.
+    h_axis = -(w * np.log(np.where(w > 0, w, 1.0))).sum(-1).mean()  # one axis; the 2-D target is u x v
     return float(n_keypoints * 2 * h_axis)
 
 
