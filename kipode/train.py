@@ -405,9 +405,10 @@ def plot_history(history: dict, path: str | Path, *, title: str = "kipode U-Net 
     va = history.get("val", [])
     if va:
         s = [r["step"] for r in va]
-        ax[1].plot(s, [r["mean_ll"] for r in va], "o-", color="C1", label="all objects")
+        # Markers on every curve: a short run validates once, and a line through one point draws nothing.
+        ax[1].plot(s, [r["mean_ll"] for r in va], "o-", color="k", label="all objects")
         for name in va[-1].get("objects", {}):
-            ax[1].plot(s, [r["objects"].get(name, np.nan) for r in va], lw=0.8, alpha=0.7, label=name)
+            ax[1].plot(s, [r["objects"].get(name, np.nan) for r in va], ".-", lw=0.8, alpha=0.7, label=name)
         ax[1].axhline(-math.log(math.pi**2), color="k", ls=":", lw=1, label="uniform -2.29")
         ax[1].legend(fontsize=7, ncol=2)
     ax[1].set_xlabel("step")
