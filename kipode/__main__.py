@@ -67,7 +67,7 @@ def _add_train(sub) -> None:
     p.add_argument("--no-augment", dest="augment", action="store_false", help="turn augmentations off")
     p.add_argument("--sigma", type=float, default=d.sigma,
                    help="target Gaussian std in pixels (default: %(default)s, the paper's; the shipped "
-                        "model's last stage used 0.25, see data/models/README.md)")
+                        "model's last two stages used 0.25, see data/models/README.md)")
     p.add_argument("--pretrained", default=None,
                    help="local torchvision resnet18 state_dict (.pth) for the encoder; width 1 only")
     p.add_argument("--init", default=None,
