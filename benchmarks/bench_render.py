@@ -2,7 +2,7 @@
 
 Run: ``.venv/bin/python benchmarks/bench_render.py [--repeats 20] [--images 20]``.
 
-Prints, per object, the milliseconds per 128 x 128 frame of :func:`kipode.render.render` and of a
+Prints, per object, the milliseconds per 128 x 128 frame of :func:`kipode.rendering.render` and of a
 simple reference rasteriser (a Python loop over faces, each vectorised over its bounding box,
 the textbook scheme), their ratio, and their agreement (share of pixels whose mask differs);
 then the synthetic BOP writer's images per second at 640 x 480 and the crop dataset's items per
@@ -24,7 +24,7 @@ from kipode.data.crops import CropDataset
 from kipode.data.synthetic import default_render_workers, random_rotation, write_dataset
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import OBJECT_NAMES, make_object
-from kipode.render import render
+from kipode.rendering import render
 
 K128 = np.array([[220.0, 0, 63.5], [0, 220.0, 63.5], [0, 0, 1]])
 

@@ -2,23 +2,21 @@
 
 A small library behind step-by-step notebooks. The modules, in the order data flows
 through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distribution``,
-``objects``, ``keypoints``, ``render``, ``data``, ``model``, ``checkpoint``, ``train``,
-``evaluate``, ``calibration``, ``viz``, ``widgets``, and ``toy`` (the exactly solvable toy
-world of the first lessons). Equation numbers refer to Iversen, Haugaard and Buch, BMVC 2022.
+``objects``, ``keypoints``, ``rendering``, ``data``, ``model``, ``checkpoint``, ``train``,
+``oracle``, ``evaluate``, ``calibration``, ``viz``, ``widgets``, ``cli``, and ``toy`` (the exactly
+solvable toy world of the first lessons). Equation numbers refer to Iversen, Haugaard and Buch,
+BMVC 2022.
 
 What the notebooks use most is re-exported here, imported on first use; so is every submodule
-(``kipode.so3``, ...), so ``import kipode`` itself loads little (the renderer, torch and trimesh).
+(``kipode.so3``, ...), so ``import kipode`` itself loads nothing heavy (no torch, no healpy).
 """
 
 import importlib
 
 # What ``import kipode`` offers, and the module each name lives in. The modules are imported on first
 # use (PEP 562), so ``import kipode`` stays cheap: a worker process that only renders images never loads
-# healpy, roma or torch.compile's machinery.
-#
-# ``render`` is the one name that is both a function and a submodule. Importing a submodule binds it
-# as an attribute of the package, which would shadow a lazily exported function of the same name, so
-# the renderer's two functions are imported here, eagerly (torch and trimesh, a few seconds).
+# healpy, roma or torch.compile's machinery. The renderer's module is ``kipode.rendering``, so that
+# ``kipode.render`` is always the function (a submodule of that name would shadow it once imported).
 _EXPORTS = {
     "ShapeError": "kipode._checks",
     "quick_mode": "kipode._env",
@@ -33,13 +31,11 @@ _EXPORTS = {
     "OBJECT_NAMES": "kipode.objects", "default_objects": "kipode.objects", "make_object": "kipode.objects",
     "geodesic_distance": "kipode.so3", "healpix_grid": "kipode.so3", "nearest": "kipode.so3",
     "random_rotations": "kipode.so3",
+    "render": "kipode.rendering", "render_scene": "kipode.rendering",
 }
-# (not ``render``: that name is the function, bound below)
-_SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "data", "model",
-               "checkpoint", "train", "evaluate", "calibration", "viz", "widgets", "toy")
-
-
-from kipode.render import render, render_scene  # noqa: E402 - see above
+_SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "rendering", "data",
+               "model", "checkpoint", "train", "oracle", "evaluate", "calibration", "viz", "widgets", "cli",
+               "toy")
 
 
 def __getattr__(name: str):

@@ -35,6 +35,7 @@ from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_d
 
 __all__ = [
     "DEFAULT_LEVELS",
+    "nearest_cells",
     "check_levels",
     "coverage",
     "credible_mass_bounds",
@@ -91,7 +92,7 @@ def coverage(credible_masses, levels: Sequence[float] = DEFAULT_LEVELS) -> dict[
     return {a: float((c <= a).to(torch.float64).mean()) for a in lv}
 
 
-def _nearest_cells(dist, R: torch.Tensor) -> torch.Tensor:
+def nearest_cells(dist, R: torch.Tensor) -> torch.Tensor:
     """Indices of the grid cells of ``dist`` nearest to rotations ``R`` (n, 3, 3)."""
     if hasattr(dist, "nearest"):
         return dist.nearest(R)
@@ -126,7 +127,7 @@ def credible_mass_bounds(dist, R) -> tuple[torch.Tensor, torch.Tensor]:
     R = as_tensor(R, "R")
     check_shape(R, ("*", 3, 3), "R")
     Rf, batch = flatten_batch_dims(R, end_dim=-3)
-    idx = _nearest_cells(dist, Rf)
+    idx = nearest_cells(dist, Rf)
     logd = dist.log_density.to(torch.float64)
     # Sort once: tail[i] is the mass of the cells whose density is >= the i-th smallest, so the
     # mass at least as probable as d is tail[first index with density >= d] and the mass strictly

@@ -35,7 +35,7 @@ import torch
 
 from kipode._checks import as_tensor, check_shape, flatten_batch_dims, is_positive_int, unflatten_batch_dims
 from kipode.likelihood import check_log_heatmaps, grid_log_likelihood
-from kipode.so3 import _check_recursion, grid_rotations, grid_size, healpix_grid, nearest
+from kipode.so3 import check_recursion, grid_rotations, grid_size, healpix_grid, nearest
 
 __all__ = [
     "LOG_UNIFORM",
@@ -128,7 +128,7 @@ class RotationDistribution:
             >>> RotationDistribution.uniform(0).mass[:3]
             tensor([0.0139, 0.0139, 0.0139])
         """
-        s = _check_recursion(recursion)
+        s = check_recursion(recursion)
         grid = healpix_grid(s, dtype=dtype)
         M = grid.shape[0]
         return cls(grid, torch.full((M,), LOG_UNIFORM, dtype=grid.dtype),
@@ -157,7 +157,7 @@ class RotationDistribution:
             (1.0, 1.9872, 1.9872)
         """
         if isinstance(grid, (int, np.integer)) and not isinstance(grid, bool):
-            s = _check_recursion(grid, "grid")
+            s = check_recursion(grid, "grid")
             ld = _check_log_density(log_density, grid_size(s))
             G = healpix_grid(s, dtype=ld.dtype if ld.is_floating_point() else None, device=ld.device)
         else:
@@ -168,9 +168,9 @@ class RotationDistribution:
             if G.shape[0] == 0:
                 raise ValueError("grid: empty")
             ld = _check_log_density(log_density, G.shape[0])
-            from kipode.so3 import _grid_recursion
+            from kipode.so3 import grid_recursion
 
-            s = _grid_recursion(G)
+            s = grid_recursion(G)
         ld = ld.to(dtype=G.dtype, device=G.device)
         log_mass = torch.log_softmax(ld.to(torch.float64), 0)
         log_d = log_mass + (math.log(G.shape[0]) + LOG_UNIFORM)
@@ -343,7 +343,7 @@ def rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 3,
         >>> d.recursion, round(float(d.log_density.min()), 4), round(float(d.log_density.max()), 4)
         (1, -2.2895, -2.2895)
     """
-    s = _check_recursion(recursion)
+    s = check_recursion(recursion)
     h = check_log_heatmaps(log_heatmaps)
     grid = healpix_grid(s, dtype=h.dtype, device=h.device)
     ll = grid_log_likelihood(h, keypoints, grid, t_est, K, translation_steps, translation_extent, approx,
@@ -389,8 +389,8 @@ def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: 
         >>> len(d), round(float(d.mass.sum()), 6), round(float(d.log_likelihood(torch.eye(3))), 4)
         (212, 1.0, -2.2895)
     """
-    hi = _check_recursion(recursion)
-    lo = _check_recursion(coarse_recursion, "coarse_recursion")
+    hi = check_recursion(recursion)
+    lo = check_recursion(coarse_recursion, "coarse_recursion")
     if lo > hi:
         raise ValueError(f"coarse_recursion: must be <= recursion ({hi}), got {lo}")
     keep = grid_size(lo) // 8 if keep is None else keep

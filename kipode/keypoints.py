@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import trimesh
 
-__all__ = ["farthest_point_sampling", "sample_surface"]
+__all__ = ["farthest_point_sampling", "sample_surface", "object_keypoints", "default_keypoints"]
 
 
 def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int = 0) -> np.ndarray:
@@ -75,3 +75,31 @@ def farthest_point_sampling(mesh: trimesh.Trimesh, n: int = 16, seed: int = 0, *
         chosen[i] = np.argmax(dist)
         dist = np.minimum(dist, np.linalg.norm(pts - pts[chosen[i]], axis=1))
     return torch.from_numpy(pts[chosen].astype(np.float32))
+
+
+def object_keypoints(objects, n: int = 16, seed: int = 0) -> dict[int, torch.Tensor]:
+    """Furthest-point-sampled keypoints of objects: ``{obj_id: (n, 3) float32}``, metres.
+
+    Args:
+        objects: anything with ``obj_id`` and ``mesh`` attributes (an ``ObjectModel``, a dataset's
+            own object).
+        n: keypoints per object (the paper: 16).
+        seed: seed of the surface sample (the shipped models: 0).
+
+    Returns:
+        ``{obj_id: (n, 3)}`` float32 tensors in each object's frame, in ``objects``' order.
+    """
+    return {int(o.obj_id): farthest_point_sampling(o.mesh, n=n, seed=seed) for o in objects}
+
+
+def default_keypoints(n: int = 16, seed: int = 0) -> dict[int, torch.Tensor]:
+    """The procedural objects' keypoints: ``{obj_id: (n, 3) float32}`` (see :func:`object_keypoints`).
+
+    Example:
+        >>> kp = default_keypoints()
+        >>> sorted(kp), tuple(kp[1].shape), kp[1].dtype
+        ([1, 2, 3, 4, 5], (16, 3), torch.float32)
+    """
+    from kipode.objects import default_objects
+
+    return object_keypoints(default_objects(), n=n, seed=seed)

@@ -63,6 +63,8 @@ __all__ = [
     "MIN_LOG_PROB",
     "APPROXIMATIONS",
     "INTERPOLATIONS",
+    "parse_approx",
+    "approx_label",
     "approx_tau",
     "check_log_heatmaps",
     "out_of_crop_floor",
@@ -86,34 +88,68 @@ _NORMALISATION_ATOL = 1e-3  # |logsumexp - 0| allowed per channel (float32 log_s
 # --------------------------------------------------------------------------- validation
 
 
+def parse_approx(value) -> str | float:
+    """Read an approximation: ``"coupled"`` (Eq. 6), ``"independent"`` (Eq. 4), or a tau > 0.
+
+    The one parser of approximations in kipode: a number, or a string holding one (``"4"``,
+    ``"tau=4"``), is a tau; the names are case-insensitive.
+
+    Raises:
+        ValueError: naming ``approx`` for anything else (an unknown name, a tau <= 0, NaN, a bool).
+
+    Example:
+        >>> parse_approx("coupled"), parse_approx("4"), parse_approx("tau=8"), parse_approx(2.5)
+        ('coupled', 4.0, 8.0, 2.5)
+    """
+    expected = f"one of {APPROXIMATIONS}, a positive number tau or 'tau=<number>'"
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text in APPROXIMATIONS:
+            return text
+        try:
+            value = float(text.removeprefix("tau=").removeprefix("tau"))
+        except ValueError as err:
+            raise ValueError(f"approx: expected {expected}, got {value!r}") from err
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"approx: expected {expected}, got {type(value).__name__} {value!r}")
+    tau = float(value)
+    if not (math.isfinite(tau) and tau > 0):
+        raise ValueError(f"approx: tau must be a positive finite number (1 = independent, N = coupled), "
+                         f"got {value!r}")
+    return tau
+
+
+def approx_label(approx) -> str:
+    """A short name of an approximation for tables and legends.
+
+    Example:
+        >>> approx_label("coupled"), approx_label(4), approx_label("tau=2.5")
+        ('coupled', 'tau=4', 'tau=2.5')
+    """
+    approx = parse_approx(approx)
+    return approx if isinstance(approx, str) else f"tau={approx:g}"
+
+
 def approx_tau(approx, n_keypoints: int) -> float:
     """The tau of an approximation: ``"coupled"`` is ``N`` (Eq. 6), ``"independent"`` is 1 (Eq. 4).
 
     Args:
-        approx: ``"coupled"``, ``"independent"`` or a positive number tau.
+        approx: anything :func:`parse_approx` reads.
         n_keypoints: ``N``.
 
     Returns:
         tau, the divisor of the summed per-keypoint log-likelihoods.
 
     Example:
-        >>> approx_tau("coupled", 16), approx_tau("independent", 16), approx_tau(4, 16)
+        >>> approx_tau("coupled", 16), approx_tau("independent", 16), approx_tau("tau=4", 16)
         (16.0, 1.0, 4.0)
     """
-    if isinstance(approx, str):
-        if approx == "coupled":
-            return float(n_keypoints)
-        if approx == "independent":
-            return 1.0
-        raise ValueError(f"approx: expected one of {APPROXIMATIONS} or a positive float tau, got {approx!r}")
-    if isinstance(approx, bool) or not isinstance(approx, (int, float, np.integer, np.floating)):
-        raise TypeError(f"approx: expected one of {APPROXIMATIONS} or a positive float tau, "
-                        f"got {type(approx).__name__}")
-    tau = float(approx)
-    if not (math.isfinite(tau) and tau > 0):
-        raise ValueError(f"approx: tau must be a positive finite number (1 = independent, N = coupled), "
-                         f"got {approx!r}")
-    return tau
+    approx = parse_approx(approx)
+    if approx == "coupled":
+        return float(n_keypoints)
+    if approx == "independent":
+        return 1.0
+    return approx
 
 
 def _check_interpolation(interpolation) -> str:

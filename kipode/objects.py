@@ -50,6 +50,7 @@ __all__ = [
     "ObjectModel",
     "make_object",
     "default_objects",
+    "procedural_names",
     "load_mesh",
     "models_info_from_mesh",
     "box_texture_atlas",
@@ -506,3 +507,13 @@ def load_mesh(path, units: str = "auto") -> trimesh.Trimesh:
     if scale != 1.0:
         mesh.apply_scale(scale)
     return mesh
+
+
+def procedural_names() -> dict[int, str]:
+    """obj_id -> name of kipode's procedural objects (an object's id is its 1-based position).
+
+    Example:
+        >>> procedural_names()
+        {1: 'box', 2: 'clamp', 3: 'can', 4: 'bowl', 5: 'mug'}
+    """
+    return {i + 1: name for i, name in enumerate(OBJECT_NAMES)}

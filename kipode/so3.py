@@ -44,6 +44,8 @@ from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_d
 __all__ = [
     "MAX_RECURSION",
     "grid_size",
+    "check_recursion",
+    "grid_recursion",
     "grid_spacing",
     "healpix_grid",
     "grid_rotations",
@@ -66,7 +68,17 @@ MAX_RECURSION = 6
 _BASE_TILTS = 6  # tilt bins at recursion 0; 12 pixels x 6 tilts = 72 cells
 
 
-def _check_recursion(recursion, name: str = "recursion") -> int:
+def check_recursion(recursion, name: str = "recursion") -> int:
+    """``recursion`` as an int after checking it is a HEALPix level in ``0..MAX_RECURSION``.
+
+    Raises:
+        TypeError: for a non-integer (a bool, a float, a string), naming ``name``.
+        ValueError: for a level outside ``0..MAX_RECURSION``, naming ``name``.
+
+    Example:
+        >>> check_recursion(3)
+        3
+    """
     if isinstance(recursion, bool) or not isinstance(recursion, (int, np.integer)):
         raise TypeError(f"{name}: expected an int in 0..{MAX_RECURSION}, got {type(recursion).__name__}")
     if not 0 <= int(recursion) <= MAX_RECURSION:
@@ -81,7 +93,7 @@ def grid_size(recursion: int) -> int:
         >>> [grid_size(s) for s in range(4)]
         [72, 576, 4608, 36864]
     """
-    return 72 * 8 ** _check_recursion(recursion)
+    return 72 * 8 ** check_recursion(recursion)
 
 
 def grid_spacing(recursion: int) -> float:
@@ -96,7 +108,7 @@ def grid_spacing(recursion: int) -> float:
         >>> round(math.degrees(grid_spacing(3)), 2)
         7.5
     """
-    return math.pi / (3 * 2 ** _check_recursion(recursion))
+    return math.pi / (3 * 2 ** check_recursion(recursion))
 
 
 # --------------------------------------------------------------------------- construction
@@ -204,7 +216,7 @@ def grid_rotations(recursion: int, index, *, dtype: torch.dtype | None = None) -
         >>> bool(torch.allclose(grid_rotations(2, i), healpix_grid(2)[i]))
         True
     """
-    s = _check_recursion(recursion)
+    s = check_recursion(recursion)
     index = as_tensor(index, "index")
     if index.is_floating_point() or index.dtype == torch.bool:
         raise TypeError(f"index: must be an integer tensor, got {index.dtype}")
@@ -242,7 +254,7 @@ def healpix_grid(recursion: int, *, dtype: torch.dtype | None = None, device=Non
         >>> bool(torch.allclose(G @ G.transpose(-1, -2), torch.eye(3).expand(576, 3, 3), atol=1e-6))
         True
     """
-    s = _check_recursion(recursion)
+    s = check_recursion(recursion)
     dtype = torch.get_default_dtype() if dtype is None else dtype
     if not dtype.is_floating_point:
         raise TypeError(f"dtype: must be a floating dtype, got {dtype}")
@@ -327,8 +339,13 @@ def _nearest_brute(grid: torch.Tensor, R: torch.Tensor, chunk: int = 1 << 22) ->
     return best
 
 
-def _grid_recursion(grid: torch.Tensor) -> int | None:
-    """The recursion ``s`` if ``grid`` is (equal to) :func:`healpix_grid` ``(s)``, else ``None``."""
+def grid_recursion(grid: torch.Tensor) -> int | None:
+    """The recursion ``s`` if ``grid`` ``(M, 3, 3)`` equals :func:`healpix_grid` ``(s)``, else ``None``.
+
+    Example:
+        >>> grid_recursion(healpix_grid(1)), grid_recursion(healpix_grid(1)[:10])
+        (1, None)
+    """
     M = grid.shape[0]
     for s in range(MAX_RECURSION + 1):
         if 72 * 8**s == M:
@@ -363,13 +380,13 @@ def nearest(grid_or_recursion, R) -> torch.Tensor:
     check_finite(R, "R")
     flat, batch = flatten_batch_dims(R, end_dim=-3)
     if isinstance(grid_or_recursion, (int, np.integer)) and not isinstance(grid_or_recursion, bool):
-        s, grid = _check_recursion(grid_or_recursion, "grid_or_recursion"), None
+        s, grid = check_recursion(grid_or_recursion, "grid_or_recursion"), None
     else:
         grid = as_tensor(grid_or_recursion, "grid_or_recursion")
         check_shape(grid, (None, 3, 3), "grid_or_recursion")
         if grid.shape[0] == 0:
             raise ValueError("grid_or_recursion: the grid is empty")
-        s = _grid_recursion(grid) if grid.is_floating_point() else None
+        s = grid_recursion(grid) if grid.is_floating_point() else None
     if flat.shape[0] == 0:
         return torch.zeros(batch, dtype=torch.long, device=R.device)
     if s is not None:

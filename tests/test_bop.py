@@ -15,7 +15,7 @@ from kipode.data.bop import BopDataset
 from kipode.data.synthetic import _make_image, bbox_of_mask, write_dataset
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import make_object
-from kipode.render import render
+from kipode.rendering import render
 
 K_SMALL = np.array([[266.7, 0.0, 79.5], [0.0, 266.9, 59.5], [0.0, 0.0, 1.0]])  # YCB-V's camera, 160 x 120
 SMALL = dict(width=160, height=120, K=K_SMALL, progress=False)
@@ -316,7 +316,7 @@ def test_write_ply_keeps_vertex_and_face_colours(tmp_path):
 
 
 def test_render_cli_writes_a_readable_dataset_and_resumes(tmp_path, capsys):
-    from kipode.__main__ import main
+    from kipode.cli import main
 
     args = ["render", "--out", str(tmp_path / "ds"), "--split", "test", "--seed", "4", "--objects", "box",
             "clamp", "--objects-per-image", "1", "2", "--no-progress"]

@@ -22,7 +22,7 @@ from kipode.data.crops import CropDataset, _warp, crop_box, crop_record, gaussia
 from kipode.data.synthetic import random_background, random_rotation
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import make_object
-from kipode.render import render
+from kipode.rendering import render
 from tests.helpers import BATCH_SHAPES
 
 K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])

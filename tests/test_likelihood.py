@@ -17,8 +17,9 @@ from kipode.likelihood import (
     translation_grid,
     translation_offsets,
 )
-from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
-from tests.likelihood_helpers import (
+from tests.helpers import (
+    BATCH_SHAPES,
+    FLOAT_DTYPES,
     GEN,
     K_CROP,
     R_CROP,
@@ -294,7 +295,7 @@ def test_bad_input_is_named():
         pose_log_likelihood(h, kp, R, t, K_CROP, approx="joint")
     with pytest.raises(ValueError, match="approx"):
         pose_log_likelihood(h, kp, R, t, K_CROP, approx=-1.0)
-    with pytest.raises(TypeError, match="approx"):
+    with pytest.raises(ValueError, match="approx"):
         pose_log_likelihood(h, kp, R, t, K_CROP, approx=True)
     with pytest.raises(ValueError, match="interpolation"):
         pose_log_likelihood(h, kp, R, t, K_CROP, interpolation="cubic")
@@ -314,3 +315,18 @@ def test_uniform_heatmaps_give_uniform_values():
         warnings.simplefilter("error")  # no warning on the plain eager path
         g = grid_log_likelihood(h, object_keypoints(), R, T_OBJ, K_CROP, 3, 0.002)
     torch.testing.assert_close(g, torch.full((20,), -math.log(r * r) + math.log(9), dtype=torch.float64))
+
+
+def test_one_parser_of_approximations():
+    """``likelihood.parse_approx`` is the one reader: every spelling of a tau gives the same number,
+    and the engine and the evaluation accept the same set with the same error type."""
+    from kipode.likelihood import approx_label, parse_approx
+
+    assert parse_approx("coupled") == "coupled" and parse_approx(" Independent ") == "independent"
+    assert parse_approx("4") == parse_approx("tau=4") == parse_approx(4) == approx_tau("tau=4", 16) == 4.0
+    assert approx_label("8") == "tau=8" and approx_label("coupled") == "coupled"
+    for bad in ("mixed", "0", "tau=-1", float("nan"), True, None):
+        with pytest.raises(ValueError, match="approx"):
+            parse_approx(bad)
+        with pytest.raises(ValueError, match="approx"):
+            approx_tau(bad, 16)

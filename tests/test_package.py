@@ -10,25 +10,24 @@ import pytest
 import kipode
 
 
-def test_import_kipode_loads_only_the_renderer():
-    """``import kipode`` alone must not import healpy, roma, torch._dynamo or matplotlib (a render
+def test_import_kipode_loads_nothing_heavy():
+    """``import kipode`` alone must not import torch, trimesh, healpy, roma or matplotlib (a render
     worker, the CLI's ``--help`` and a notebook's first cell all pay for what it loads)."""
-    code = ("import sys, kipode; heavy = [m for m in ('healpy', 'roma', 'torch._dynamo', 'matplotlib', "
-            "'kipode.so3', 'kipode.model') if m in sys.modules]; print(','.join(heavy))")
+    code = ("import sys, kipode; heavy = [m for m in ('torch', 'trimesh', 'healpy', 'roma', 'matplotlib', "
+            "'kipode.so3', 'kipode.model', 'kipode.rendering') if m in sys.modules]; print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
 
 
 def test_every_exported_name_resolves_to_its_module():
-    import kipode.render  # noqa: F401 - binds the submodule; kipode.render must stay the function
+    import kipode.rendering  # noqa: F401 - binding the renderer's module must not shadow the function
 
-    eager = {"render": "kipode.render", "render_scene": "kipode.render"}
-    modules = dict(kipode._EXPORTS, **eager)
+    modules = kipode._EXPORTS
     for name in kipode.__all__:
         value = getattr(kipode, name)
         if name != "__version__":
             assert value is getattr(sys.modules[modules[name]], name), name
-    assert callable(kipode.render) and kipode.render.__module__ == "kipode.render"
+    assert callable(kipode.render) and kipode.render.__module__ == "kipode.rendering"
     assert kipode.so3 is sys.modules["kipode.so3"]  # submodules too, without an explicit import
     assert set(kipode.__all__) - {"__version__"} == set(modules)
     assert {"healpix_grid", "so3", "train"} <= set(dir(kipode))
@@ -38,3 +37,10 @@ def test_unknown_attribute_is_an_attribute_error():
     with pytest.raises(AttributeError, match="module 'kipode' has no attribute 'healpix_grd'"):
         kipode.healpix_grd  # noqa: B018 - the access is the test
     assert not hasattr(kipode, "not_a_module")
+
+
+def test_from_kipode_import_render_is_the_function_in_a_fresh_process():
+    code = ("from kipode import render; import kipode.rendering, kipode; "
+            "print(callable(render), render is kipode.render, type(kipode.rendering).__name__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True", "module"]

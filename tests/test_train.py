@@ -15,7 +15,7 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
-from kipode.__main__ import main
+from kipode.cli import main
 from kipode.checkpoint import load_checkpoint, load_model, save_checkpoint
 from kipode.data.crops import target_entropy
 from kipode.model import KeypointUNet

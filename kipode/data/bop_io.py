@@ -14,13 +14,13 @@ The BOP format (bop_toolkit's ``docs/bop_datasets_format.md``): per scene folder
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import trimesh
+
+from kipode._io import atomic_path, atomic_write_bytes, atomic_write_text
 
 __all__ = ["read_json", "write_json_atomic", "parse_pose", "parse_camera", "write_ply", "read_image",
            "write_image"]
@@ -41,17 +41,7 @@ def read_json(path) -> dict | list:
 
 def write_json_atomic(path, data, indent: int | None = 2) -> None:
     """Write JSON to a temporary file beside ``path`` and rename it over ``path`` (never half-written)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=indent)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, json.dumps(data, indent=indent))
 
 
 def _numbers(value, n: int, where: str, key: str) -> np.ndarray:
@@ -121,10 +111,9 @@ def write_image(path, image: np.ndarray, *, jpg_quality: int = 95) -> None:
     path = Path(path)
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image
     params = [cv2.IMWRITE_JPEG_QUALITY, jpg_quality] if path.suffix.lower() in (".jpg", ".jpeg") else []
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    if not cv2.imwrite(str(tmp), img, params):
-        raise OSError(f"{path}: could not write the image")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img, params):
+            raise OSError(f"{path}: could not write the image")
 
 
 def write_ply(path, mesh: trimesh.Trimesh, *, scale: float = 1000.0) -> None:
@@ -183,10 +172,4 @@ def write_ply(path, mesh: trimesh.Trimesh, *, scale: float = 1000.0) -> None:
     names = {"<f4": "float", "u1": "uchar"}
     header += [f"property {names[dt]} {name}" for name, dt in fields]
     header += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(vert.tobytes())
-        f.write(face.tobytes())
-    os.replace(tmp, path)
+    atomic_write_bytes(path, ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes())

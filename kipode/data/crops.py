@@ -42,22 +42,64 @@ from kipode._checks import as_tensor, check_shape
 from kipode.camera import crop_matrix
 from kipode.data.augment import photometric
 
-__all__ = ["crop_box", "crop_record", "gaussian_heatmaps", "target_entropy", "CropDataset"]
+__all__ = ["crop_box", "crop_record", "gaussian_log_heatmaps", "gaussian_heatmaps", "target_entropy",
+           "CropDataset"]
 
 
-def _gaussian_weights_1d(x: np.ndarray, grid: np.ndarray, sigma: float) -> np.ndarray:
-    """One axis of a target: the softmax of ``-(grid - x)^2 / (2 sigma^2)`` over ``grid``.
+def _gaussian_log_weights_1d(x: torch.Tensor, grid: torch.Tensor, sigma: float) -> torch.Tensor:
+    """One axis of a target, in log space: the log-softmax of ``-(grid - x)^2 / (2 sigma^2)``.
 
-    ``x`` ``(..., 1)`` positions and ``grid`` ``(G,)`` pixel centres, in pixels (float64); returns
-    ``(..., G)`` weights summing to 1 along the last axis.
+    ``x`` ``(..., 1)`` positions and ``grid`` ``(G,)`` pixel centres, in pixels; returns ``(..., G)``
+    log-weights whose exponentials sum to 1 along the last axis (finite everywhere: no underflow
+    to ``-inf`` however narrow the Gaussian).
     """
-    logit = -((grid - x) ** 2) / (2 * sigma**2)
-    e = np.exp(logit - logit.max(-1, keepdims=True))
-    return e / e.sum(-1, keepdims=True)
+    return torch.log_softmax(-((grid - x) ** 2) / (2 * sigma**2), dim=-1)
+
+
+def gaussian_log_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
+    """Log of Gaussian heatmaps at 2-D points, each a log-softmax over a ``size x size`` grid.
+
+    The one Gaussian heatmap of kipode: the training targets (:func:`gaussian_heatmaps`) and the
+    ideal network's heatmaps (:mod:`kipode.oracle`) are both made by it. Channel ``i`` is
+    ``log softmax_(u, v) (-|(u, v) - k_i|^2 / (2 sigma^2))``; the 2-D softmax of a sum of a ``u``
+    and a ``v`` term factorises into two 1-D ones, so it is computed as ``log w_v + log w_u``.
+    A point outside the grid still gives a normalised heatmap (its mass on the nearest border).
+
+    Args:
+        points_2d: ``(*, 2)`` pixel coordinates ``(u, v)``, pixel centres at integers (typically
+            ``(*, N, 2)`` for N keypoints).
+        size: the side ``r`` of the heatmaps, pixels.
+        sigma: the Gaussian's standard deviation, pixels.
+
+    Returns:
+        ``(*, r, r)`` log-heatmaps, ``[..., v, u]``, in the dtype of ``points_2d`` (float32 for
+        integer input).
+
+    Example:
+        >>> h = gaussian_log_heatmaps(torch.tensor([[3.0, 5.0]]), 8)
+        >>> h.shape, tuple(int(i) for i in divmod(int(h[0].argmax()), 8)), round(float(h.exp().sum()), 4)
+        (torch.Size([1, 8, 8]), (5, 3), 1.0)
+    """
+    pts = as_tensor(points_2d, "points_2d")
+    if not pts.is_floating_point():
+        pts = pts.to(torch.get_default_dtype())
+    check_shape(pts, ("*", 2), "points_2d")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"size: must be a positive int (pixels), got {size!r}")
+    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma: must be a positive number of pixels, got {sigma!r}")
+    if not bool(torch.isfinite(pts).all()):
+        raise ValueError("points_2d: must be finite")
+    grid = torch.arange(size, dtype=pts.dtype, device=pts.device)
+    log_wu = _gaussian_log_weights_1d(pts[..., 0:1], grid, sigma)  # (*, r) over u
+    log_wv = _gaussian_log_weights_1d(pts[..., 1:2], grid, sigma)  # (*, r) over v
+    return log_wv[..., :, None] + log_wu[..., None, :]  # (*, r, r), [v, u]
 
 
 def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
     """Gaussian heatmaps at 2-D points, each normalised to sum 1 over an ``size x size`` grid.
+
+    The training targets: the exponential of :func:`gaussian_log_heatmaps`, computed in float64.
 
     Args:
         points_2d: ``(*, N, 2)`` pixel coordinates ``(u, v)``, pixel centres at integers.
@@ -72,21 +114,8 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
         >>> tuple(int(x) for x in np.unravel_index(int(h[0].argmax()), (8, 8)))
         (5, 3)
     """
-    pts = as_tensor(points_2d, "points_2d", dtype=torch.float32)
-    check_shape(pts, ("*", 2), "points_2d")
-    if not isinstance(size, int) or size < 1:
-        raise ValueError(f"size: must be a positive int, got {size!r}")
-    if not sigma > 0:
-        raise ValueError(f"sigma: must be positive (pixels), got {sigma!r}")
-    if not bool(torch.isfinite(pts).all()):
-        raise ValueError("points_2d: must be finite")
-    # The 2-D softmax of -d^2 / (2 sigma^2) factorises into two 1-D softmaxes (u and v). In numpy:
-    # torch's thread pool makes such tiny ops slow on a busy machine.
-    p = pts.numpy().astype(np.float64)
-    g = np.arange(size, dtype=np.float64)
-    wu = _gaussian_weights_1d(p[..., 0:1], g, sigma)  # (*, N, r)
-    wv = _gaussian_weights_1d(p[..., 1:2], g, sigma)
-    return torch.from_numpy((wv[..., :, None] * wu[..., None, :]).astype(np.float32))  # (*, N, r, r), [v, u]
+    pts = as_tensor(points_2d, "points_2d", dtype=torch.float64)
+    return gaussian_log_heatmaps(pts, size, sigma).exp().to(torch.float32)
 
 
 def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) -> float:
@@ -120,11 +149,11 @@ def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) ->
     if not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples: must be a positive int, got {samples!r}")
     half = int(math.ceil(10 * sigma)) + 1  # beyond 10 sigma the weights (< e^-50 of the peak) add nothing
-    g = np.arange(-half, half + 1, dtype=np.float64)
-    offsets = (np.arange(samples) + 0.5) / samples  # (S,) keypoint position inside its pixel
-    w = _gaussian_weights_1d(offsets[:, None], g, sigma)  # (S, G), the same weights as the targets'
-    # 0 log 0 = 0: for sigma well below a pixel the weights next to the peak underflow to exactly 0.
-    h_axis = -(w * np.log(np.where(w > 0, w, 1.0))).sum(-1).mean()  # one axis; the 2-D target is u x v
+    g = torch.arange(-half, half + 1, dtype=torch.float64)
+    offsets = (torch.arange(samples, dtype=torch.float64) + 0.5) / samples  # (S,) position inside its pixel
+    log_w = _gaussian_log_weights_1d(offsets[:, None], g, sigma)  # (S, G), the targets' own weights
+    # log_w stays finite, so a weight that underflows to 0 contributes 0 * finite = 0 (0 log 0 = 0).
+    h_axis = -(log_w.exp() * log_w).sum(-1).mean()  # one axis; the 2-D target is u x v
     return float(n_keypoints * 2 * h_axis)
 
 

@@ -45,7 +45,7 @@ from tqdm.auto import tqdm
 from kipode._checks import is_positive_int
 from kipode.data.bop_io import read_json, write_image, write_json_atomic, write_ply
 from kipode.objects import ObjectModel, default_objects
-from kipode.render import random_light, render_scene
+from kipode.rendering import random_light, render_scene
 
 __all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "random_background",
            "random_rotation", "bbox_of_mask", "DEPTH_SCALE", "POOL_MIN_IMAGES"]

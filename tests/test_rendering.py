@@ -13,7 +13,7 @@ from kipode.camera import project
 from kipode.data.synthetic import random_rotation
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import make_object
-from kipode.render import keypoint_visibility, render, render_scene
+from kipode.rendering import keypoint_visibility, render, render_scene
 from tests.helpers import BATCH_SHAPES
 
 K128 = np.array([[100.0, 0, 63.5], [0, 100.0, 63.5], [0, 0, 1]])

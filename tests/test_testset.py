@@ -1,0 +1,46 @@
+"""Tests of kipode.data.testset: the cache folder and the synthetic test sets."""
+
+from pathlib import Path
+
+import pytest
+
+from kipode.data.bop import BopDataset
+from kipode.data.testset import TEST_SEED_OFFSET, cache_root, synthetic_test_set
+
+
+def test_cache_root_follows_kipode_cache_then_xdg_then_home(monkeypatch, tmp_path):
+    monkeypatch.setenv("KIPODE_CACHE", str(tmp_path / "mine"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_root() == tmp_path / "mine"
+    monkeypatch.delenv("KIPODE_CACHE")
+    assert cache_root() == tmp_path / "xdg" / "kipode"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_root() == tmp_path / "home" / ".cache" / "kipode"
+
+
+def test_the_cache_is_never_inside_the_repository(monkeypatch):
+    monkeypatch.delenv("KIPODE_CACHE", raising=False)
+    repo = Path(__file__).resolve().parents[1]
+    assert repo not in cache_root().resolve().parents
+
+
+def test_synthetic_test_set_is_written_once_with_every_object(tmp_path):
+    root = synthetic_test_set(5, 2, objects=["box", "clamp"], cache_dir=tmp_path, progress=False)
+    assert root.parent == tmp_path and (root / ".complete").is_file()
+    counts = {}
+    for rec in BopDataset(root, split="test"):
+        counts[rec.obj_id] = counts.get(rec.obj_id, 0) + 1
+    assert set(counts) == {1, 2} and min(counts.values()) >= 2
+    stamp = (root / "test").stat().st_mtime_ns
+    assert synthetic_test_set(5, 2, objects=["box", "clamp"], cache_dir=tmp_path, progress=False) == root
+    assert (root / "test").stat().st_mtime_ns == stamp  # reused, not rewritten
+    assert [p for p in tmp_path.iterdir() if p != root] == []  # no temporary folder left behind
+    assert TEST_SEED_OFFSET > 20_000  # never one of the training (10 000) or validation (20 000) offsets
+
+
+def test_synthetic_test_set_rejects_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="objects: unknown"):
+        synthetic_test_set(0, 2, objects=["teapot"], cache_dir=tmp_path)
+    with pytest.raises(ValueError, match="images_per_object"):
+        synthetic_test_set(0, 0, cache_dir=tmp_path)
