@@ -40,6 +40,9 @@ lab: $(STAMP)
 # OpenMP threads that spin while waiting make torch 30-50x slower when the 2 cores are shared
 # (pytest, notebook kernels, JupyterLab): let them sleep instead (the lab target sets it too).
 test: export OMP_WAIT_POLICY ?= PASSIVE
+# Tests and notebooks time no kernels: the eager likelihood kernel spares each process (each notebook
+# kernel) a compile of tens of seconds. A test that checks the compiled path passes compile=True.
+test: export KIPODE_COMPILE ?= 0
 test: $(STAMP) browser
 	$(PY) -m ruff check kipode tests benchmarks
 	$(PY) -m pytest $(PYTEST_ARGS)

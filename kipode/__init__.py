@@ -34,8 +34,8 @@ _EXPORTS = {
     "render": "kipode.rendering", "render_scene": "kipode.rendering",
 }
 _SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "rendering", "data",
-               "model", "checkpoint", "train", "oracle", "evaluate", "calibration", "viz", "widgets", "cli",
-               "toy")
+               "model", "checkpoint", "config", "train", "oracle", "cases", "evaluate", "calibration", "viz",
+               "widgets", "cli", "toy")
 
 
 def __getattr__(name: str):

@@ -97,8 +97,9 @@ def make_cases(
     from kipode.objects import OBJECT_NAMES, make_object, procedural_names
 
     names = dict(procedural_names() if names is None else names)
-    if symmetries is None:  # the procedural objects' own, for the ids that carry their names
-        symmetries = {i: make_object(n).symmetries() for i, n in names.items() if n in OBJECT_NAMES}
+    if symmetries is None:  # the procedural objects' own, for their own ids and names only
+        symmetries = {i: make_object(n).symmetries() for i, n in names.items()
+                      if n in OBJECT_NAMES and procedural_names().get(i) == n}
     if oracle_symmetries is not None and model is not None:
         raise ValueError("oracle_symmetries: only for the oracle (model=None); "
                          "a model draws its own heatmaps")

@@ -19,6 +19,10 @@ Reading checks everything and raises :class:`CheckpointError` (a ``ValueError``)
 for a truncated or corrupted file, a file that is not a kipode checkpoint, or one whose tensors do
 not fit the architecture its metadata describes.
 
+Runs built on a checkpoint: :func:`check_same_network` (the architecture, objects and crop size
+match), :func:`init_from_checkpoint` (start a fine-tuning run from trained weights) and
+:func:`export_model` (copy a trained model, with its loss curve and history, for shipping).
+
 The shipped default model lives at ``data/models/default.pt`` in the repository (found next to
 the ``kipode`` package, i.e. ``Path(kipode.__file__).parents[1] / "data/models/default.pt"``); the
 environment variable ``KIPODE_DEFAULT_MODEL`` points elsewhere. ``load_model()`` without a path
@@ -29,12 +33,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from kipode._io import atomic_path, atomic_write_text
 from kipode.model import KeypointUNet
 
 __all__ = [
@@ -42,11 +47,16 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "default_model_path",
+    "names_from_meta",
+    "check_objects_match",
     "save_checkpoint",
     "load_checkpoint",
     "load_model",
     "model_metadata",
     "keypoints_from_meta",
+    "check_same_network",
+    "init_from_checkpoint",
+    "export_model",
 ]
 
 FORMAT = "kipode-checkpoint"
@@ -112,8 +122,70 @@ def model_metadata(model: KeypointUNet, keypoints: dict, *, crop_size: int, name
 
 
 def keypoints_from_meta(meta: dict) -> dict[int, torch.Tensor]:
-    """``{obj_id: (N, 3) float32 tensor}`` from a checkpoint's metadata (metres, object frame)."""
-    return {int(k): torch.tensor(v, dtype=torch.float32) for k, v in meta["keypoints"].items()}
+    """``{obj_id: (N, 3) float32 tensor}`` from a checkpoint's metadata (metres, object frame).
+
+    Raises:
+        ValueError: when ``meta`` has no ``"keypoints"`` (it is not a kipode checkpoint's metadata).
+    """
+    kp = meta.get("keypoints") if isinstance(meta, Mapping) else None
+    if not kp:
+        raise ValueError("meta: has no 'keypoints' (obj_id -> (N, 3)); is it a kipode checkpoint's metadata?")
+    return {int(k): torch.tensor(v, dtype=torch.float32) for k, v in kp.items()}
+
+
+def names_from_meta(meta: Mapping | None) -> dict[int, str]:
+    """``{obj_id: name}`` from a checkpoint's metadata (``{}`` for ``None`` or no objects).
+
+    Reads a checkpoint's ``"objects"`` list (``[{"name", "obj_id"}, ...]``) or a plain
+    ``{obj_id: name}`` mapping.
+
+    Example:
+        >>> names_from_meta({"objects": [{"name": "box", "obj_id": 1}]})
+        {1: 'box'}
+    """
+    objs = meta.get("objects") if isinstance(meta, Mapping) else None
+    if isinstance(objs, Mapping):
+        return {int(k): str(v) for k, v in objs.items()}
+    if isinstance(objs, Sequence):
+        return {int(o["obj_id"]): str(o["name"]) for o in objs if isinstance(o, Mapping)}
+    return {}
+
+
+def check_objects_match(meta: Mapping, names: Mapping[int, str], *, where: str = "checkpoint") -> None:
+    """Raise unless a checkpoint knows every object of a dataset, by obj_id and by name.
+
+    A model's heatmap channels belong to its own objects and keypoints: evaluating it on another
+    dataset's objects that happen to share obj_ids (LM-O's ape is obj_id 1, like kipode's box)
+    would be a silent mapping onto the wrong object.
+
+    Args:
+        meta: the checkpoint's metadata (its ``"objects"``).
+        names: the dataset's ``{obj_id: name}`` (e.g. from :func:`kipode.data.bop.dataset_objects`).
+        where: the checkpoint's name, for the message.
+
+    Raises:
+        ValueError: naming the obj_ids the checkpoint does not serve, or those whose names differ.
+
+    Example:
+        >>> meta = {"objects": [{"name": "box", "obj_id": 1}]}
+        >>> check_objects_match(meta, {1: "box"})
+        >>> try:
+        ...     check_objects_match(meta, {1: "ape", 5: "can"})
+        ... except ValueError as err:
+        ...     print("[5] are not among them" in str(err), "{1: 'ape'}" in str(err))
+        True True
+    """
+    theirs = names_from_meta(meta)
+    missing = sorted(set(names) - set(theirs))
+    other = sorted(i for i in names if i in theirs and str(names[i]) != theirs[i]
+                   and not str(names[i]).startswith("obj_"))  # an unnamed dataset object: ids decide
+    if missing or other:
+        parts = []
+        if missing:
+            parts.append(f"the dataset's objects {missing} are not among them")
+        if other:
+            parts.append(f"obj_ids {other} are other objects there ({ {i: names[i] for i in other} })")
+        raise ValueError(f"{where}: serves objects {theirs}; " + ", and ".join(parts))
 
 
 def save_checkpoint(path: str | Path, model: KeypointUNet, meta: dict, *, training: dict | None = None,
@@ -147,21 +219,8 @@ def save_checkpoint(path: str | Path, model: KeypointUNet, meta: dict, *, traini
     payload = {"format": FORMAT, "format_version": FORMAT_VERSION, "meta": meta_json, "state_dict": state}
     if training is not None:
         payload["training"] = training
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; give it the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, fsync=True) as tmp:
+        torch.save(payload, tmp)
     return path
 
 
@@ -259,3 +318,91 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
             raise CheckpointError(f"{path}: tensor {k} holds NaN or infinite values")
     model.to(device).eval()
     return model, meta
+
+
+# ----------------------------------------------------------------------------- runs built on a checkpoint
+
+
+def check_same_network(meta: dict, path: str | Path, model: KeypointUNet, crop_size: int) -> None:
+    """Raise a ``ValueError`` naming ``path`` unless its checkpoint has ``model``'s architecture,
+    objects and crop size.
+
+    Args:
+        meta: the checkpoint's metadata.
+        path: the checkpoint's file (named in the error).
+        model: the network of this run.
+        crop_size: this run's crop side in pixels.
+
+    Raises:
+        ValueError: naming the first of ``crop_size``, ``width``, ``n_keypoints`` and the object ids
+            that differs, with the checkpoint's value and this run's.
+    """
+    for key, want in (("crop_size", crop_size), ("width", model.width), ("n_keypoints", model.n_keypoints)):
+        if meta[key] != want:
+            raise ValueError(f"{path}: was trained with {key}={meta[key]}, this run has {want}")
+    ids = [o["obj_id"] for o in meta["objects"]]
+    if ids != list(model.obj_ids):
+        raise ValueError(f"{path}: serves objects {ids}, this run {list(model.obj_ids)}")
+
+
+def init_from_checkpoint(model: KeypointUNet, path: str | Path, *, crop_size: int, keypoints: dict) -> dict:
+    """Load a trained model's weights into ``model`` to fine-tune it (``TrainConfig.init``).
+
+    The checkpoint must match the run: the same width, keypoint count, crop size, objects and
+    object-frame keypoints (heatmap channel ``i`` means keypoint ``i``). Optimizer and schedule are
+    not taken from it: a fine-tuning run has its own.
+
+    Args:
+        model: the network to load the weights into (in place).
+        path: a kipode checkpoint (``model.pt`` or ``last.pt``).
+        crop_size: this run's crop side in pixels.
+        keypoints: ``{obj_id: (N, 3)}`` this run's keypoints, metres; must equal the checkpoint's
+            to within 1e-6.
+
+    Returns:
+        The checkpoint's metadata.
+
+    Raises:
+        ValueError: naming ``path`` and what differs from this run.
+    """
+    path = Path(path)
+    ckpt = load_checkpoint(path, map_location="cpu")
+    meta = ckpt["meta"]
+    check_same_network(meta, path, model, crop_size)
+    theirs = keypoints_from_meta(meta)
+    for i, kp in keypoints.items():
+        if not torch.allclose(theirs[int(i)], torch.as_tensor(kp, dtype=torch.float32), atol=1e-6):
+            raise ValueError(f"{path}: object {i}'s keypoints differ from this run's")
+    model.load_state_dict(ckpt["state_dict"])
+    return meta
+
+
+def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Path:
+    """Copy a trained ``model.pt`` to ``dst`` (optionally float16), with ``<stem>_loss_curve.png`` and
+    ``<stem>_history.json`` beside it.
+
+    When the metadata records the targets' ``sigma`` and the history an ``entropy_floor``, the
+    floor is recomputed from that sigma with :func:`~kipode.data.crops.target_entropy` (the exact
+    entropy of the discretised targets), in the shipped metadata and the history file alike.
+
+    Args:
+        src: the trained checkpoint.
+        dst: the ``.pt`` file to write; its folder is created.
+        half: store the weights as float16.
+
+    Returns:
+        ``dst``.
+    """
+    from kipode.data.crops import target_entropy
+    from kipode.viz import plot_history
+
+    dst = Path(dst)
+    model, meta = load_model(src)
+    history = dict(meta.get("history", {}))
+    if "sigma" in meta and "entropy_floor" in history:
+        history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)
+        meta = dict(meta, history=history)
+    save_checkpoint(dst, model, meta, half=half)
+    plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"))
+    atomic_write_text(dst.with_name(f"{dst.stem}_history.json"), json.dumps(history, indent=1))
+    return dst

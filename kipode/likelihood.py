@@ -31,18 +31,14 @@ offsets change neither the depth ``Z`` nor mix the axes, ``u`` depends only on `
 only on ``dy``: the projection and index arithmetic is done for ``T + T`` values per rotation and
 keypoint instead of ``T * T``, and only the gathers and the reduction run over the full product.
 Rotations are processed in chunks (bounded memory), in two stages: indices and weights
-``(m, T, N)``, then gathers, interpolation and the reductions over ``(m, T, T, N)``. The second
-stage is written twice, the same maths for two runtimes: few large ops for eager PyTorch, plain
-pointwise ops that ``torch.compile`` (inductor, C++ on the CPU) fuses into one loop nest. The
-compiled path is built once per process and falls back to the eager one if compiling fails
-(see :func:`grid_log_likelihood`).
+``(m, T, N)``, then gathers, interpolation and the reductions over ``(m, T, T, N)``. How this
+runs fast (look-up tables, ``torch.compile``, chunk sizes, the eager fallback) is the private
+:mod:`kipode._kernels`; nothing there changes a result beyond float rounding.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import warnings
 
 import numpy as np
 import torch
@@ -56,7 +52,7 @@ from kipode._checks import (
     is_positive_int,
     unflatten_batch_dims,
 )
-from kipode._env import quick_mode
+from kipode._kernels import grid_logsumexp, lookup_tables, pixel_index, read
 from kipode.camera import check_intrinsics
 
 __all__ = [
@@ -215,59 +211,6 @@ def out_of_crop_floor(log_heatmaps) -> torch.Tensor:
     return h.reshape(h.shape[0], -1).amin(-1).clamp(min=MIN_LOG_PROB)
 
 
-def _prepare(h: torch.Tensor, dtype: torch.dtype) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
-    """Look-up tables for the bilinear corners and the floors ``(N,)``.
-
-    Four flat tables ``(N * (r + 1)**2,)``: entry ``(n, y, x)`` of table ``ab`` holds pixel
-    ``(y + a, x + b)`` of channel ``n`` (the edge pixel repeated past the edge), so one index
-    reads all four corners. Row ``r`` and column ``r`` hold the channel's floor: an index pointing
-    there reads the out-of-crop value from all four tables.
-    """
-    n, r, _ = h.shape
-    floor = h.reshape(n, -1).amin(-1).to(dtype).clamp(min=MIN_LOG_PROB)
-    hc = torch.maximum(h.to(dtype), floor[:, None, None])  # -inf pixels read as the floor
-    e = torch.nn.functional.pad(hc[None], (0, 1, 0, 1), mode="replicate")[0]  # (N, r+1, r+1)
-    tables = []
-    for a in (0, 1):
-        for b in (0, 1):
-            t = floor[:, None, None].expand(n, r + 1, r + 1).clone()
-            t[:, :r, :r] = e[:, a:a + r, b:b + r]
-            tables.append(t.reshape(-1))
-    return tuple(tables), floor
-
-
-def _pixel_index(u: torch.Tensor, v: torch.Tensor, r: int, bilinear: bool):
-    """Column ``iu``, row ``iv`` (``r`` when outside the crop) and bilinear weights, elementwise."""
-    in_u = (u >= -0.5) & (u <= r - 0.5)
-    in_v = (v >= -0.5) & (v <= r - 0.5)
-    uc = u.clamp(0, r - 1)
-    vc = v.clamp(0, r - 1)
-    if bilinear:
-        fu, fv = torch.floor(uc), torch.floor(vc)
-        wu, wv = uc - fu, vc - fv
-    else:  # the pixel holding (u, v); a tie at .5 goes up
-        fu, fv = torch.floor(uc + 0.5).clamp(max=r - 1), torch.floor(vc + 0.5).clamp(max=r - 1)
-        wu = wv = None
-    iu = torch.where(in_u, fu, r).to(torch.int32)
-    iv = torch.where(in_v, fv, r).to(torch.int32)
-    return iu, iv, wu, wv
-
-
-def _read(tables, idx, wu, wv):
-    """Gather at flat ``idx`` and interpolate (``wu is None``: nearest, corner 00 only)."""
-    flat = idx.reshape(-1)
-
-    def at(t):  # index_select on a flat index: the fastest eager gather (no int64 copy)
-        return t.index_select(0, flat).view(idx.shape)
-
-    if wu is None:
-        return at(tables[0])
-    t00, t01, t10, t11 = tables
-    top = torch.lerp(at(t00), at(t01), wu)
-    bottom = torch.lerp(at(t10), at(t11), wu)
-    return torch.lerp(top, bottom, wv)
-
-
 def _intrinsics(K, dtype, device) -> torch.Tensor:
     K = as_tensor(K, "K", dtype=dtype, device=device)
     check_shape(K, (3, 3), "K")
@@ -290,10 +233,10 @@ def _keypoints(keypoints, n: int, dtype, device) -> torch.Tensor:
 def _lookup(tables, r: int, u: torch.Tensor, v: torch.Tensor, interpolation: str) -> torch.Tensor:
     """Per-keypoint log-likelihoods at pixel coordinates ``u, v`` of shape ``(B, N)``."""
     n = u.shape[-1]
-    iu, iv, wu, wv = _pixel_index(u, v, r, interpolation == "bilinear")
+    iu, iv, wu, wv = pixel_index(u, v, r, interpolation == "bilinear")
     base = torch.arange(n, device=u.device, dtype=torch.int32) * (r + 1) ** 2
     idx = base + iv * (r + 1) + iu
-    return _read(tables, idx, wu, wv)
+    return read(tables, idx, wu, wv)
 
 
 def _project_keypoints(kp, R, t, K, name_R="R", name_t="t"):
@@ -356,7 +299,7 @@ def per_keypoint_log_likelihood(log_heatmaps, keypoints, R, t, K, interpolation=
     """
     interpolation = _check_interpolation(interpolation)
     h, kp, R, t, K, batch, dtype = _pose_inputs(log_heatmaps, keypoints, R, t, K)
-    tables, _ = _prepare(h, dtype)
+    tables = lookup_tables(h, out_of_crop_floor(h), dtype)
     Rf, _ = flatten_batch_dims(R, end_dim=-3)
     tf, _ = flatten_batch_dims(t, end_dim=-2)
     n, r = h.shape[0], h.shape[-1]
@@ -444,111 +387,6 @@ def translation_grid(t_est, steps: int = 11, extent: float = 0.010) -> torch.Ten
     return t_est + d
 
 
-def _grid_indices(R, kp, t0, off, fx, fy, cx, cy, r: int, bilinear: bool):
-    """Stage 1 of a chunk ``R (m, 3, 3)``: row and column indices and weights, each ``(m, T, N)``.
-
-    ``u`` depends on the x offset only and ``v`` on the y offset only, so this is ``T + T`` values
-    per rotation and keypoint, not ``T * T``. ``rows`` already holds the channel's offset into the
-    flat tables (``n * (r + 1)**2 + iv * (r + 1)``); ``cols`` is ``iu``.
-    """
-    X = torch.einsum("mij,nj->mni", R, kp) + t0  # (m, N, 3)
-    iz = 1.0 / X[..., 2]  # depth is checked positive before the kernel runs
-    u = (fx * X[..., 0] * iz + cx)[:, None, :] + (fx * iz)[:, None, :] * off[:, None]  # (m, T_x, N)
-    v = (fy * X[..., 1] * iz + cy)[:, None, :] + (fy * iz)[:, None, :] * off[:, None]  # (m, T_y, N)
-    iu, iv, wu, wv = _pixel_index(u, v, r, bilinear)
-    base = torch.arange(kp.shape[0], device=R.device, dtype=torch.int32) * (r + 1) ** 2  # (N,)
-    return base + iv * (r + 1), iu, wu, wv
-
-
-def _reduce_eager(rows, cols, wu, wv, t00, t01, t10, t11, inv_tau):
-    """Stage 2, for the eager runtime (few big ops: ``index_select``, ``lerp``): ``(m,)``.
-
-    Gathers ``(m, T_y, T_x, N)`` keypoints last, sums the keypoints (Eq. 6 / Eq. 4 / tau) and
-    log-sum-exps the ``T_y * T_x`` translations.
-    """
-    idx = rows[:, :, None, :] + cols[:, None, :, :]  # (m, T_y, T_x, N)
-    if wu is None:
-        val = _read((t00,), idx, None, None)
-    else:
-        val = _read((t00, t01, t10, t11), idx, wu[:, None, :, :], wv[:, :, None, :])
-    L = val.sum(-1) * inv_tau  # (m, T_y, T_x)
-    return torch.logsumexp(L.flatten(1), -1)
-
-
-def _reduce_fused(rows, cols, wu, wv, t00, t01, t10, t11, inv_tau):
-    """Stage 2, written for inductor (the same maths as :func:`_reduce_eager`): ``(m,)``.
-
-    Plain indexing and ``a + w * (b - a)`` lower to one loop nest over ``(m, T_y, T_x)`` with the
-    keypoints as a vector lane; the four tables are strided views of one ``(P, 4)`` array, so a
-    pixel's corners share a cache line.
-    """
-    idx = rows[:, :, None, :] + cols[:, None, :, :]  # (m, T_y, T_x, N)
-    if wu is None:
-        val = t00[idx]
-    else:
-        wu, wv = wu[:, None, :, :], wv[:, :, None, :]
-        a, b, c, d = t00[idx], t01[idx], t10[idx], t11[idx]
-        top = a + wu * (b - a)
-        bottom = c + wu * (d - c)
-        val = top + wv * (bottom - top)
-    L = val.sum(-1) * inv_tau  # (m, T_y, T_x)
-    return torch.logsumexp(L.flatten(1), -1)
-
-
-def _eager_chunk(Rc, geo, tables, inv_tau, r, bilinear):
-    return _reduce_eager(*_grid_indices(Rc, *geo, r, bilinear), *tables, inv_tau)
-
-
-_COMPILED: dict = {}
-_COMPILE_FAILED: set = set()
-_COMPILED_SHAPES: set = set()
-# torch.compile specialises on shapes and dtypes; dynamo recompiles a function at most 8 times and
-# then runs it eagerly (the fused stage is slow eagerly), so beyond this many configurations the
-# eager kernels are used instead.
-_MAX_COMPILED_SHAPES = 6
-
-
-def _compiled_chunk(device_type: str, shape_key=None):
-    """The two stages under ``torch.compile``, built once per device type.
-
-    ``None`` after a compiler failure, or when ``shape_key`` (the static shapes and dtype of a call)
-    would be one configuration too many.
-    """
-    if device_type in _COMPILE_FAILED:
-        return None
-    if shape_key is not None and shape_key not in _COMPILED_SHAPES:
-        if len(_COMPILED_SHAPES) >= _MAX_COMPILED_SHAPES:
-            return None
-        _COMPILED_SHAPES.add(shape_key)
-    if device_type not in _COMPILED:
-        # indices are in range by construction (clamped; the floor row and column): no index asserts
-        opts = {"assert_indirect_indexing": False}
-        stage1 = torch.compile(_grid_indices, dynamic=False, fullgraph=True, options=opts)
-        stage2 = torch.compile(_reduce_fused, dynamic=False, fullgraph=True, options=opts)
-
-        def chunk(Rc, geo, tables, inv_tau, r, bilinear):
-            return stage2(*stage1(Rc, *geo, r, bilinear), *tables, inv_tau)
-
-        _COMPILED[device_type] = chunk
-    return _COMPILED[device_type]
-
-
-def _use_compile(compile, n_poses: int) -> bool:
-    """Resolve ``compile=None``: ``KIPODE_COMPILE`` (1/0) if set, else big work outside quick mode."""
-    if compile is not None:
-        return bool(compile)
-    flag = os.environ.get("KIPODE_COMPILE", "").strip().lower()
-    if flag in ("1", "true", "yes"):
-        return True
-    if flag in ("0", "false", "no"):
-        return False
-    return n_poses >= _AUTO_COMPILE_POSES and not quick_mode()
-
-
-#: ``compile=None`` compiles when a call evaluates at least this many poses (recursion 3 x 11 x 11 is 4.46 M).
-_AUTO_COMPILE_POSES = 1 << 22
-
-
 def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps: int = 11,
                         translation_extent: float = 0.010, approx="coupled", interpolation="bilinear", *,
                         chunk_size: int | None = None, compile: bool | None = None) -> torch.Tensor:
@@ -575,7 +413,7 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
         chunk_size: rotations per chunk (default: about 8 M look-ups a chunk compiled, 0.5 M eager).
         compile: run the chunk kernels under ``torch.compile`` (True), eagerly (False), or decide
             (None): the environment variable ``KIPODE_COMPILE`` (1 or 0) if set, else compile for
-            calls of at least 4 M poses outside quick mode. The first compiled call of a process
+            calls of at least 4 M poses. The first compiled call of a process
             compiles (tens of seconds; inductor caches on disk); if compiling fails, a warning is
             given and the eager kernel is used. Results agree to float rounding.
 
@@ -621,41 +459,9 @@ def grid_log_likelihood(log_heatmaps, keypoints, R, t_est, K, translation_steps:
                for Rc in Rf.split(max(1, (1 << 20) // (n * T * T)))]
         return unflatten_batch_dims(torch.cat(out), batch)
 
-    tables, _ = _prepare(h, dtype)
+    tables = lookup_tables(h, out_of_crop_floor(h), dtype)
     geo = (kp, t_est, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2])  # 0-d tensors: new values never recompile
     inv_tau = torch.tensor(1.0 / tau, dtype=dtype, device=h.device)
-    bilinear = interpolation == "bilinear"
-    chunk = None
-    if _use_compile(compile, B * T * T):
-        # ~8 M look-ups a chunk: each chunk wakes the thread pool, which costs milliseconds under
-        # OMP_WAIT_POLICY=PASSIVE (4x smaller chunks were ~30 % slower). A power of two: HEALPix grids
-        # (72 * 8**s rotations) then split into whole chunks (4096 rotations at N=16, T=11).
-        m = int(chunk_size) if chunk_size is not None else \
-            1 << max(0, ((1 << 23) // (n * T * T)).bit_length() - 1)
-        chunk = _compiled_chunk(h.device.type, (h.device.type, dtype, n, r, T, m, bilinear))
-    if chunk is None:
-        m = int(chunk_size) if chunk_size is not None else max(1, (1 << 19) // (n * T * T))  # cache-friendly
-        m = min(m, B)
-    else:
-        t4 = torch.stack(tables, -1)  # (P, 4): the compiled gather reads a pixel's corners from one line
-        tables = tuple(t4[:, c] for c in range(4))
-    out = torch.empty(B, dtype=dtype, device=h.device)
-    with torch.no_grad():
-        for b0 in range(0, B, m):
-            Rc = Rf[b0:b0 + m]
-            k = Rc.shape[0]
-            if chunk is None:
-                out[b0:b0 + k] = _eager_chunk(Rc, geo, tables, inv_tau, r, bilinear)
-                continue
-            if k < m:  # pad the last chunk: the compiled kernels keep one static shape
-                Rc = torch.cat([Rc, Rc[:1].expand(m - k, 3, 3)])
-            try:
-                out[b0:b0 + k] = chunk(Rc, geo, tables, inv_tau, r, bilinear)[:k]
-            except Exception as err:  # noqa: BLE001 - any compiler failure: the eager kernels, same maths
-                _COMPILE_FAILED.add(h.device.type)
-                _COMPILED.pop(h.device.type, None)
-                warnings.warn(f"torch.compile of the likelihood kernel failed ({type(err).__name__}: {err}); "
-                              "using the eager kernel", RuntimeWarning, stacklevel=2)
-                return grid_log_likelihood(h, kp, R, t_est, K, translation_steps, translation_extent, tau,
-                                           interpolation, chunk_size=chunk_size, compile=False)
+    out = grid_logsumexp(Rf, geo, tables, inv_tau, r, interpolation == "bilinear", chunk_size=chunk_size,
+                         compile=compile)
     return unflatten_batch_dims(out, batch)

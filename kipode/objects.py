@@ -52,6 +52,8 @@ __all__ = [
     "default_objects",
     "procedural_names",
     "load_mesh",
+    "load_bop_objects",
+    "BOP_OBJECT_NAMES",
     "models_info_from_mesh",
     "box_texture_atlas",
 ]
@@ -507,6 +509,93 @@ def load_mesh(path, units: str = "auto") -> trimesh.Trimesh:
     if scale != 1.0:
         mesh.apply_scale(scale)
     return mesh
+
+
+#: Object names of well-known BOP datasets, by the dataset folder's name (BOP files carry ids only).
+BOP_OBJECT_NAMES: dict[str, dict[int, str]] = {
+    "lm": {1: "ape", 2: "benchvise", 3: "bowl", 4: "camera", 5: "can", 6: "cat", 7: "cup", 8: "driller",
+           9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone"},
+}
+BOP_OBJECT_NAMES["lmo"] = {i: BOP_OBJECT_NAMES["lm"][i] for i in (1, 5, 6, 8, 9, 10, 11, 12)}
+
+
+def _bop_symmetries(info: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(discrete (S, 3, 3) identity first, continuous axes (A, 3))`` from a ``models_info`` entry.
+
+    BOP stores a discrete symmetry as a row-major 4 x 4 ``[R | t]`` (t in mm); the rotation is what
+    the pose distribution sees (``R_true @ S`` looks like ``R_true``), so only ``R`` is kept, as the
+    nearest rotation (the files round it). ``t`` is the offset of an axis that misses the model's
+    origin (under 1 mm for LM-O's eggbox and glue).
+    """
+    from kipode.so3 import project_to_so3  # here: procedural objects never need it
+
+    rots = [np.eye(3)]
+    for k, flat in enumerate(info.get("symmetries_discrete", [])):
+        T = np.asarray(flat, dtype=np.float64).reshape(-1)
+        if T.size != 16:
+            raise ValueError(f"{where}: symmetries_discrete[{k}] must hold 16 numbers (a 4 x 4 matrix)")
+        R = T.reshape(4, 4)[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-2) or np.linalg.det(R) <= 0:
+            raise ValueError(f"{where}: symmetries_discrete[{k}] is not a rotation")
+        rots.append(project_to_so3(R).numpy())  # stored with a few digits, like the poses
+    axes = []
+    for k, entry in enumerate(info.get("symmetries_continuous", [])):
+        a = np.asarray(entry.get("axis", []), dtype=np.float64).reshape(-1) if isinstance(entry, dict) else []
+        if len(a) != 3 or not np.linalg.norm(a) > 0:
+            raise ValueError(f"{where}: symmetries_continuous[{k}] needs a non-zero 'axis' of 3 numbers")
+        axes.append(a / np.linalg.norm(a))
+    return np.stack(rots), np.asarray(axes, dtype=np.float64).reshape(-1, 3)
+
+
+def load_bop_objects(models_dir, *, names: dict[int, str] | None = None, obj_ids=None) -> list[ObjectModel]:
+    """A BOP dataset's own objects: meshes, diameters, symmetries and names.
+
+    Reads ``models_info.json`` and ``obj_XXXXXX.ply`` (millimetres, vertex colours or a texture)
+    from a BOP ``models/`` folder; the meshes are returned in metres, as the dataset placed them
+    (BOP's poses refer to the model's own frame, so nothing is re-centred).
+
+    Args:
+        models_dir: the dataset's ``models/`` folder (or ``models_cad/``, ...).
+        names: obj_id -> name. Default: :data:`BOP_OBJECT_NAMES` of the dataset when the folder
+            above ``models_dir`` is named like a known dataset (``lmo``, ``lm``), else
+            ``obj_XXXXXX``.
+        obj_ids: load only these objects (default: every entry of ``models_info.json``).
+
+    Returns:
+        ``ObjectModel`` objects sorted by obj_id, with ``discrete`` and ``continuous_axes`` from
+        ``symmetries_discrete`` / ``symmetries_continuous``.
+
+    Raises:
+        FileNotFoundError: no ``models_info.json`` or a missing mesh, naming the file.
+        ValueError: a malformed ``models_info.json`` entry, or ``obj_ids`` it does not list.
+    """
+    from kipode.data.bop_io import read_json
+
+    folder = Path(models_dir)
+    info_path = folder / "models_info.json"
+    if not info_path.is_file():
+        raise FileNotFoundError(f"{info_path}: not found; a BOP models folder holds models_info.json and "
+                                "obj_XXXXXX.ply files")
+    raw = read_json(info_path)
+    if not isinstance(raw, dict) or not all(str(k).isdigit() and isinstance(v, dict) for k, v in raw.items()):
+        raise ValueError(f"{info_path}: expected a JSON object mapping obj_id to a dict")
+    infos = {int(k): v for k, v in raw.items()}
+    ids = sorted(infos) if obj_ids is None else sorted(int(i) for i in obj_ids)
+    unknown = sorted(set(ids) - set(infos))
+    if unknown:
+        raise ValueError(f"obj_ids: {unknown} are not in {info_path}; available: {sorted(infos)}")
+    if names is None:
+        names = BOP_OBJECT_NAMES.get(folder.resolve().parent.name.lower(), {})
+    out = []
+    for i in ids:
+        where = f"{info_path} entry {i}"
+        if "diameter" not in infos[i]:
+            raise ValueError(f"{where}: missing 'diameter' (mm)")
+        discrete, axes = _bop_symmetries(infos[i], where)
+        mesh = load_mesh(folder / f"obj_{i:06d}.ply", units="mm")
+        out.append(ObjectModel(name=str(names.get(i, f"obj_{i:06d}")), obj_id=i, mesh=mesh,
+                               models_info=dict(infos[i]), discrete=discrete, continuous_axes=axes))
+    return out
 
 
 def procedural_names() -> dict[int, str]:

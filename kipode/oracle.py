@@ -7,8 +7,7 @@ method could do with perfect heatmaps, these stand in for the network:
   exactly the training target (:func:`kipode.data.crops.gaussian_log_heatmaps`) in log form;
 * :func:`symmetric_oracle_log_heatmaps`: a network honest about an object's symmetries, the equal
   mixture over the symmetries of the Gaussians at the moved keypoints (the paper's Fig. 1);
-* :func:`procedural_oracle_symmetries`: the symmetries the command line's symmetric oracle mixes
-  over for kipode's procedural objects.
+* :func:`symmetry_mixtures`: the symmetries the command line's symmetric oracle mixes over.
 
 Every heatmap is a normalised log-softmax over the crop's pixels (``[..., i, v, u]``).
 """
@@ -23,7 +22,7 @@ from kipode._checks import as_tensor, check_finite, check_shape
 from kipode.camera import project, transform_points
 from kipode.data.crops import gaussian_log_heatmaps
 
-__all__ = ["oracle_log_heatmaps", "symmetric_oracle_log_heatmaps", "procedural_oracle_symmetries",
+__all__ = ["oracle_log_heatmaps", "symmetric_oracle_log_heatmaps", "symmetry_mixtures",
            "ORACLE_TURNS"]
 
 #: Turns about a continuous symmetry axis in the symmetric oracle's mixture: 2 degree steps keep
@@ -126,18 +125,21 @@ def symmetric_oracle_log_heatmaps(keypoints, R, t, K, symmetries, size: int, sig
     return torch.logsumexp(log_h, dim=0) - math.log(S.shape[0])  # (N, r, r): the equal mixture
 
 
-def procedural_oracle_symmetries(n_continuous: int = ORACLE_TURNS) -> dict[int, torch.Tensor]:
-    """obj_id -> the symmetries ``(S, 3, 3)`` of each symmetric procedural object (identity first).
+def symmetry_mixtures(objects, n_continuous: int = ORACLE_TURNS) -> dict[int, torch.Tensor]:
+    """obj_id -> the symmetries ``(S, 3, 3)`` (identity first) of each symmetric object in ``objects``.
 
-    What ``python -m kipode evaluate --oracle-symmetric`` mixes the oracle's Gaussians over;
-    a continuous symmetry is sampled as ``n_continuous`` turns. Objects without a symmetry besides
+    What ``python -m kipode evaluate --oracle-symmetric`` mixes the oracle's Gaussians over; a
+    continuous symmetry is sampled as ``n_continuous`` turns. Objects without a symmetry besides
     the identity are left out (they get one Gaussian per keypoint).
 
+    Args:
+        objects: ``ObjectModel`` objects (procedural, or a dataset's own).
+        n_continuous: turns about a continuous symmetry axis.
+
     Example:
-        >>> {i: tuple(S.shape) for i, S in procedural_oracle_symmetries(8).items()}
+        >>> from kipode.objects import default_objects
+        >>> {i: tuple(S.shape) for i, S in symmetry_mixtures(default_objects(), 8).items()}
         {2: (2, 3, 3), 4: (8, 3, 3)}
     """
-    from kipode.objects import default_objects
-
-    out = {o.obj_id: o.symmetries(n_continuous) for o in default_objects()}
+    out = {o.obj_id: o.symmetries(n_continuous) for o in objects}
     return {i: S for i, S in out.items() if S.shape[0] > 1}

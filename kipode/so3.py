@@ -428,13 +428,18 @@ def geodesic_distance(R1, R2) -> torch.Tensor:
     return roma.rotmat_geodesic_distance(R1, R2)
 
 
-def random_rotations(n: int, *, generator: torch.Generator | None = None, dtype: torch.dtype | None = None,
-                     device=None) -> torch.Tensor:
-    """``n`` rotations drawn uniformly (from the Haar measure) with roma's ``random_rotmat``.
+def random_rotations(n: int, *, generator: torch.Generator | np.random.Generator | None = None,
+                     dtype: torch.dtype | None = None, device=None) -> torch.Tensor:
+    """``n`` rotations drawn uniformly (from the Haar measure).
+
+    With a ``torch.Generator`` (or none) the draw is roma's ``random_rotmat``. With a numpy
+    ``Generator`` (the synthetic data's per-image generators) it is the normalised quaternion of
+    four standard normal draws per rotation, ``rng.normal(size=(n, 4))`` read as ``wxyz``: uniform,
+    since a 4-D standard normal is isotropic, and reproducible from the numpy stream alone.
 
     Args:
         n: how many.
-        generator: optional ``torch.Generator`` for reproducible draws.
+        generator: optional ``torch.Generator`` or ``numpy.random.Generator`` for reproducible draws.
         dtype: float dtype (default: torch's default dtype).
         device: device (default: CPU, or the generator's device).
 
@@ -449,6 +454,9 @@ def random_rotations(n: int, *, generator: torch.Generator | None = None, dtype:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"n: must be a non-negative int, got {n!r}")
     dtype = torch.get_default_dtype() if dtype is None else dtype
+    if isinstance(generator, np.random.Generator):
+        wxyz = torch.from_numpy(generator.normal(size=(int(n), 4)))  # (n, 4) float64
+        return quat_to_rotmat(wxyz[:, [1, 2, 3, 0]]).to(dtype=dtype, device=device)  # roma reads xyzw
     if device is None and generator is not None:
         device = generator.device
     return roma.random_rotmat(int(n), dtype=dtype, device=device, generator=generator)

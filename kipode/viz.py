@@ -23,7 +23,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 
 import matplotlib.pyplot as plt
@@ -32,6 +31,8 @@ import torch
 from matplotlib.figure import Figure
 
 from kipode._checks import as_tensor, check_finite, check_shape
+from kipode.calibration import check_levels
+from kipode.distribution import LOG_UNIFORM, log_density_bound
 
 __all__ = [
     "mollweide_coordinates",
@@ -40,10 +41,10 @@ __all__ = [
     "plot_reliability",
     "plot_mean_ll",
     "plot_recursion_sweep",
+    "plot_history",
     "figure_to_png",
 ]
 
-UNIFORM_LL = -math.log(math.pi**2)
 DPI = 80
 
 
@@ -323,10 +324,7 @@ def plot_so3_distribution(
 
 
 def _sorted_levels(levels) -> np.ndarray:
-    lv = np.asarray(list(levels), dtype=float)
-    if lv.ndim != 1 or lv.size == 0 or np.any((lv <= 0) | (lv >= 1)):
-        raise ValueError(f"levels: expected credible levels strictly between 0 and 1, got {list(levels)}")
-    return lv
+    return np.asarray(check_levels(levels), dtype=float)
 
 
 def plot_reliability(
@@ -386,7 +384,7 @@ def plot_reliability(
 
 def plot_mean_ll(
     per_object: Mapping[str, float] | Mapping[str, Mapping[str, float]],
-    uniform: float = UNIFORM_LL,
+    uniform: float = LOG_UNIFORM,
     upper_bound: float | None = None,
     *,
     ax=None,
@@ -454,7 +452,7 @@ def plot_recursion_sweep(
     mean_lls: Sequence[float] | Mapping[str, Sequence[float]],
     upper_bounds: Sequence[float] | None = None,
     *,
-    uniform: float = UNIFORM_LL,
+    uniform: float = LOG_UNIFORM,
     ax=None,
     title: str | None = "meanLL against HEALPix recursion",
     dpi: int = DPI,
@@ -483,7 +481,7 @@ def plot_recursion_sweep(
         raise ValueError(f"recursions: expected non-negative levels, got {list(recursions)}")
     series = dict(mean_lls) if isinstance(mean_lls, Mapping) else {"meanLL": mean_lls}
     if upper_bounds is None:
-        upper_bounds = [math.log(72 * 8**r / math.pi**2) for r in rs]
+        upper_bounds = [log_density_bound(r) for r in rs]
     if len(upper_bounds) != len(rs):
         raise ValueError(f"upper_bounds: expected {len(rs)} values, got {len(upper_bounds)}")
     if ax is None:
@@ -507,3 +505,63 @@ def plot_recursion_sweep(
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def plot_history(history: Mapping, path, *, title: str = "kipode U-Net training"):
+    """Draw a training run's loss (raw and smoothed) and validation meanLL against the step as a PNG.
+
+    Draws on a bare :class:`~matplotlib.figure.Figure` (its own Agg canvas, no pyplot), so the
+    backend of a notebook or GUI session is left alone and no figure lingers in pyplot's
+    registry; the file is written atomically (:func:`kipode._io.atomic_path`).
+
+    Args:
+        history: ``{"train": [{"step", "loss", ...}], "val": [{"step", "mean_ll", "objects"}, ...],
+            "entropy_floor": nats (optional), "val_recursion": int (optional)}``, the record of
+            :func:`kipode.train.fit`.
+        path: the PNG to write (a ``str`` or :class:`~pathlib.Path`); its folder is created.
+        title: the figure's title.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+    """
+    from pathlib import Path
+
+    from kipode._io import atomic_path
+    from kipode.distribution import LOG_UNIFORM
+
+    path = Path(path)
+    fig = Figure(figsize=(10, 3.6), dpi=90)
+    ax = fig.subplots(1, 2)
+    tr = history.get("train", [])
+    if tr:
+        s = np.array([r["step"] for r in tr])
+        loss = np.array([r["loss"] for r in tr])
+        ax[0].plot(s, loss, color="0.7", lw=0.8, label="loss (per log interval)")
+        k = max(1, len(loss) // 20)
+        if len(loss) > k:
+            smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+            ax[0].plot(s[k - 1:], smooth, color="C0", lw=1.5, label=f"moving mean ({k})")
+        floor = history.get("entropy_floor")
+        if floor:
+            ax[0].axhline(floor, color="k", ls=":", lw=1, label=f"target entropy {floor:.1f}")
+        ax[0].legend(fontsize=8)
+    ax[0].set_xlabel("step")
+    ax[0].set_ylabel("loss, Eq. 7 (nats)")
+    ax[0].set_title("training loss")
+    va = history.get("val", [])
+    if va:
+        s = [r["step"] for r in va]
+        # Markers on every curve: a short run validates once, and a line through one point draws nothing.
+        ax[1].plot(s, [r["mean_ll"] for r in va], "o-", color="k", label="all objects")
+        for name in va[-1].get("objects", {}):
+            ax[1].plot(s, [r["objects"].get(name, np.nan) for r in va], ".-", lw=0.8, alpha=0.7, label=name)
+        ax[1].axhline(LOG_UNIFORM, color="k", ls=":", lw=1, label=f"uniform {LOG_UNIFORM:.2f}")
+        ax[1].legend(fontsize=7, ncol=2)
+    ax[1].set_xlabel("step")
+    ax[1].set_ylabel("meanLL")
+    ax[1].set_title(f"validation meanLL (recursion {history.get('val_recursion', '?')})")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
+    return path

@@ -1,8 +1,11 @@
-"""Tests of kipode.checkpoint: round trips, float16 storage, atomic writes, and clear errors."""
+"""Tests of kipode.checkpoint: round trips, float16 storage, atomic writes, clear errors, and the runs
+built on a checkpoint (fine-tuning, exporting)."""
 
 from __future__ import annotations
 
 import io
+import json
+import math
 import os
 from pathlib import Path
 
@@ -12,13 +15,17 @@ import torch
 import kipode.checkpoint as ck
 from kipode.checkpoint import (
     CheckpointError,
+    check_same_network,
     default_model_path,
+    export_model,
+    init_from_checkpoint,
     keypoints_from_meta,
     load_checkpoint,
     load_model,
     model_metadata,
     save_checkpoint,
 )
+from kipode.data.crops import target_entropy
 from kipode.model import KeypointUNet
 
 
@@ -90,7 +97,7 @@ def test_interrupted_save_keeps_the_old_file(tmp_path, monkeypatch):
     before = path.read_bytes()
 
     def broken_save(obj, f, *a, **k):
-        f.write(b"PK\x03\x04 half a file")
+        Path(f).write_bytes(b"PK\x03\x04 half a file")  # save_checkpoint hands torch.save a temporary path
         raise OSError("disk full")
 
     monkeypatch.setattr(ck.torch, "save", broken_save)
@@ -193,3 +200,50 @@ def test_shipped_model_loads_when_present(monkeypatch):
     r = meta["crop_size"]
     out = model(torch.rand(1, 3, r, r), [model.obj_ids[0]])
     assert out.shape == (1, model.n_keypoints, r, r)
+
+
+def test_check_same_network_names_what_differs(tmp_path):
+    model = _model()
+    meta, _ = _meta(model)
+    check_same_network(meta, tmp_path / "m.pt", model, 32)  # the same network: no error
+    with pytest.raises(ValueError, match=r"m\.pt: was trained with crop_size=32, this run has 64"):
+        check_same_network(meta, tmp_path / "m.pt", model, 64)
+    with pytest.raises(ValueError, match="was trained with width=0.25, this run has 0.5"):
+        check_same_network(meta, tmp_path / "m.pt", _model(width=0.5), 32)
+    with pytest.raises(ValueError, match=r"serves objects \[1, 3\], this run \[1, 2\]"):
+        check_same_network(meta, tmp_path / "m.pt", _model(ids=(1, 2)), 32)
+
+
+def test_init_from_checkpoint_loads_matching_weights_only(tmp_path):
+    model = _model()
+    meta, kp = _meta(model, step=7)
+    path = save_checkpoint(tmp_path / "m.pt", model, meta)
+    fresh = _model(seed=5)
+    assert init_from_checkpoint(fresh, path, crop_size=32, keypoints=kp)["step"] == 7
+    for (k, a), b in zip(model.state_dict().items(), fresh.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(ValueError, match="object 3's keypoints differ"):
+        init_from_checkpoint(_model(), path, crop_size=32, keypoints={1: kp[1], 3: kp[3] + 0.001})
+    with pytest.raises(ValueError, match="n_keypoints=4, this run has 5"):
+        init_from_checkpoint(_model(n=5), path, crop_size=32, keypoints=kp)
+
+
+def test_export_model_recomputes_the_floor_from_sigma(tmp_path):
+    model = _model()
+    continuous = 4 * math.log(2 * math.pi * math.e * 0.25**2)  # negative: no floor of a discrete target
+    history = {"train": [{"step": 1, "loss": 30.0}, {"step": 2, "loss": 29.0}], "entropy_floor": continuous}
+    meta, _ = _meta(model, sigma=0.25, history=history)
+    src = save_checkpoint(tmp_path / "model.pt", model, meta)
+    dst = export_model(src, tmp_path / "ship" / "small.pt", half=True)
+    assert dst == tmp_path / "ship" / "small.pt"
+    shipped, shipped_meta = load_model(dst)
+    assert shipped_meta["dtype"] == "float16"
+    for k, v in model.state_dict().items():
+        assert torch.allclose(shipped.state_dict()[k].float(), v.float(), rtol=1e-3, atol=1e-3), k
+    record = json.loads((tmp_path / "ship" / "small_history.json").read_text())
+    floor = target_entropy(0.25, 4)
+    assert record["entropy_floor"] == pytest.approx(floor) and floor > 0
+    assert shipped_meta["history"] == record and record["train"] == history["train"]
+    assert (tmp_path / "ship" / "small_loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in dst.parent.iterdir()) == ["small.pt", "small_history.json",
+                                                            "small_loss_curve.png"]  # no temporary files

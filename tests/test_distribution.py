@@ -13,8 +13,9 @@ from kipode.distribution import (
     rotation_distribution,
 )
 from kipode.likelihood import pose_log_likelihood, translation_grid
-from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
-from tests.likelihood_helpers import (
+from tests.helpers import (
+    BATCH_SHAPES,
+    FLOAT_DTYPES,
     GEN,
     K_CROP,
     R_CROP,

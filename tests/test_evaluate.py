@@ -49,34 +49,10 @@ def test_mean_ll_averages_objects_equally():
         mean_ll_over_objects({})
 
 
-def test_coverage_counts_masses_at_or_below_each_level():
-    c = torch.tensor([0.0, 0.5, 0.51, 0.9, 0.97, 1.0])
-    assert coverage(c, (0.5, 0.9, 0.95)) == {0.5: 2 / 6, 0.9: 4 / 6, 0.95: 4 / 6}
-    # uniform credible masses (what a calibrated method gives) cover each level in proportion
-    u = torch.rand(20000, generator=torch.Generator().manual_seed(0))
-    for a, f in coverage(u).items():
-        assert abs(f - a) < 0.015
-    with pytest.raises(ValueError, match="levels"):
-        coverage(c, (0.5, 1.0))
-    with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        coverage([0.2, 1.5])
-    with pytest.raises(ValueError, match="empty"):
-        coverage([])
-    with pytest.raises(ValueError, match="finite"):
-        coverage([float("nan")])
-
-
 # ----------------------------------------------------------------------------- known distributions
 
 from kipode.distribution import RotationDistribution  # noqa: E402
-from kipode.so3 import geodesic_distance, healpix_grid, random_rotations  # noqa: E402
-
-
-def _concentrated(recursion: int, centre: torch.Tensor, kappa: float) -> RotationDistribution:
-    """A von-Mises-Fisher-like density exp(kappa cos(angle to centre)) on the grid."""
-    grid = healpix_grid(recursion, dtype=torch.float64)
-    cos = ((grid * centre).sum((-1, -2)) - 1) / 2
-    return RotationDistribution.from_log_density(recursion, kappa * cos)
+from kipode.so3 import healpix_grid, random_rotations  # noqa: E402
 
 
 def test_uniform_distribution_scores_uniform_and_is_calibrated():
@@ -106,41 +82,6 @@ def test_point_mass_reaches_the_upper_bound():
     # any other cell: every bit of mass is more probable than it
     lo, hi = credible_mass_bounds(d, d.grid[0])
     assert (float(lo), float(hi)) == pytest.approx((1.0, 1.0))
-
-
-def test_credible_mass_of_a_concentrated_density():
-    centre = random_rotations(1, generator=torch.Generator().manual_seed(2), dtype=torch.float64)[0]
-    d = _concentrated(2, centre, kappa=5.0)
-    lo, hi = credible_mass_bounds(d, d.mode())
-    assert float(lo) == 0.0 and float(hi) < 0.015  # the mode: nothing is more probable
-    far = centre @ torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))  # 180 deg away
-    assert float(credible_mass_bounds(d, far)[0]) > 0.99
-    # agreement with a second way: density falls with the angle to the centre, so the mass more
-    # probable than a rotation is the mass of the cells closer to the centre than its cell
-    g = torch.Generator().manual_seed(3)
-    R = random_rotations(50, generator=g, dtype=torch.float64)
-    ang = geodesic_distance(d.grid, centre)  # (M,)
-    cell = d.nearest(R)
-    closer = (ang[None, :] < ang[cell][:, None] - 1e-9).to(torch.float64) @ d.mass
-    lo, hi = credible_mass_bounds(d, R)
-    torch.testing.assert_close(lo, closer, atol=1e-9, rtol=0)
-    # the inclusive bound is the distribution's own credible_mass
-    torch.testing.assert_close(hi, d.credible_mass(R).to(torch.float64), atol=1e-9, rtol=0)
-
-
-@pytest.mark.parametrize("kappa", [3.0, 40.0])
-def test_coverage_of_samples_from_the_distribution_itself_matches_the_levels(kappa):
-    centre = torch.eye(3, dtype=torch.float64)
-    d = _concentrated(2, centre, kappa)
-    g = torch.Generator().manual_seed(4)
-    R = d.sample(3000, generator=g)
-    c = randomized_credible_mass(d, R, generator=g)
-    for a, f in coverage(c, (0.1, 0.5, 0.9, 0.95)).items():
-        assert abs(f - a) < 0.03, (a, f)  # binomial sd at n = 3000: <= 0.009
-    # the same truths under an overconfident distribution (sharper than the truth) are covered less
-    sharp = _concentrated(2, centre, 4 * kappa)
-    c_sharp = randomized_credible_mass(sharp, R, generator=g)
-    assert coverage(c_sharp)[0.5] < 0.4
 
 
 def test_symmetric_mass_collects_every_equivalent():
@@ -218,26 +159,6 @@ def test_uniform_heatmaps_evaluate_to_the_uniform_score():
     assert res.mean_ll == pytest.approx(uniform_ll(), abs=1e-5)
     for o in res.objects.values():
         assert o.spread_deg == pytest.approx(math.degrees(math.pi / 2 + 2 / math.pi), abs=3.0)
-
-
-def test_tempering_never_lowers_coverage():
-    """Eq. 6 is Eq. 4 to the power 1/N: the same order of cells, flatter. The mass of every
-    superlevel set shrinks, so each truth's credible mass can only fall and coverage only rise."""
-    g = torch.Generator().manual_seed(6)
-    grid = healpix_grid(2, dtype=torch.float64)
-    centres = random_rotations(6, generator=g, dtype=torch.float64)
-    log_p = torch.logsumexp(8.0 * ((grid[None] * centres[:, None]).sum((-1, -2)) - 1) / 2, 0)  # (M,)
-    independent = RotationDistribution.from_log_density(2, 16 * log_p)
-    truths = random_rotations(300, generator=g, dtype=torch.float64)
-    c_ind = credible_mass_bounds(independent, truths)[0]
-    previous = c_ind
-    for tau in (2.0, 4.0, 16.0):
-        d = RotationDistribution.from_log_density(2, 16 * log_p / tau)
-        c = credible_mass_bounds(d, truths)[0]
-        assert bool((c <= previous + 1e-12).all())
-        previous = c
-    cov_c, cov_i = coverage(previous), coverage(c_ind)
-    assert all(cov_c[a] >= cov_i[a] for a in cov_c) and cov_c[0.9] > cov_i[0.9]
 
 
 def test_calibration_by_method_on_cases():

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from kipode import ShapeError, so3
+from kipode import _kernels as kernels
 from kipode import likelihood as lk
 from kipode.camera import project, transform_points
 from kipode.likelihood import (
@@ -223,10 +224,10 @@ def test_compile_failure_falls_back_to_eager(monkeypatch):
     def broken(*args):
         raise RuntimeError("no compiler here")
 
-    monkeypatch.setattr(lk, "_compiled_chunk", lambda device_type, key=None: broken)
+    monkeypatch.setattr(kernels, "compiled_chunk", lambda device_type, key=None: broken)
     with pytest.warns(RuntimeWarning, match="eager"):
         got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=True)
-    lk._COMPILE_FAILED.discard("cpu")
+    kernels._COMPILE_FAILED.discard("cpu")
     torch.testing.assert_close(got, grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=False))
 
 
@@ -235,30 +236,32 @@ def test_fused_stage_equals_eager_stage(bilinear):
     """The stage written for torch.compile computes what the eager stage does (checked eagerly)."""
     h = smooth_random_log_heatmaps(16)
     kp = object_keypoints()
-    tables, _ = lk._prepare(h, torch.float64)
+    tables = kernels.lookup_tables(h, lk.out_of_crop_floor(h), torch.float64)
     R = so3.random_rotations(30, generator=GEN(12), dtype=torch.float64)
     off = translation_offsets(5, 0.004, dtype=torch.float64)
     K = K_CROP
     t0 = T_OBJ + torch.tensor([0.0, 0.0, 0.2], dtype=torch.float64)  # some keypoints leave the crop
-    idx = lk._grid_indices(R, kp, t0, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2], R_CROP, bilinear)
+    idx = kernels.grid_indices(R, kp, t0, off, K[0, 0], K[1, 1], K[0, 2], K[1, 2], R_CROP, bilinear)
     inv_tau = torch.tensor(1 / 16, dtype=torch.float64)
     t4 = torch.stack(tables, -1)
     views = tuple(t4[:, c] for c in range(4))  # the layout the compiled path uses
-    fused = lk._reduce_fused(*idx, *views, inv_tau)
-    torch.testing.assert_close(fused, lk._reduce_eager(*idx, *tables, inv_tau))
+    fused = kernels.reduce_fused(*idx, *views, inv_tau)
+    torch.testing.assert_close(fused, kernels.reduce_eager(*idx, *tables, inv_tau))
 
 
 def test_compile_switch(monkeypatch):
     monkeypatch.setenv("KIPODE_COMPILE", "0")
-    assert not lk._use_compile(None, 10**9)
+    assert not kernels.use_compile(None, 10**9)
     monkeypatch.setenv("KIPODE_COMPILE", "1")
-    assert lk._use_compile(None, 10)
+    assert kernels.use_compile(None, 10)
     monkeypatch.delenv("KIPODE_COMPILE")
-    monkeypatch.setenv("KIPODE_QUICK", "0")
-    assert lk._use_compile(None, 10**9) and not lk._use_compile(None, 10)
-    monkeypatch.setenv("KIPODE_QUICK", "1")
-    assert not lk._use_compile(None, 10**9)
-    assert lk._use_compile(True, 1) and not lk._use_compile(False, 10**9)
+    big = kernels.AUTO_COMPILE_POSES
+    assert kernels.use_compile(None, big) and not kernels.use_compile(None, big - 1)
+    # the engine reads no test or quick-mode switch: only the caller's argument and KIPODE_COMPILE
+    for quick in ("0", "1"):
+        monkeypatch.setenv("KIPODE_QUICK", quick)
+        assert kernels.use_compile(None, big)
+    assert kernels.use_compile(True, 1) and not kernels.use_compile(False, 10**9)
 
 
 def test_bad_input_is_named():

@@ -7,7 +7,7 @@ import torch
 
 from kipode import ShapeError
 from kipode.data.crops import gaussian_heatmaps
-from kipode.oracle import oracle_log_heatmaps, procedural_oracle_symmetries, symmetric_oracle_log_heatmaps
+from kipode.oracle import oracle_log_heatmaps, symmetric_oracle_log_heatmaps, symmetry_mixtures
 from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
 
 
@@ -115,8 +115,10 @@ def test_oracle_is_the_log_of_the_training_target():
     torch.testing.assert_close(oracle_log_heatmaps(kp, 64, 0.7).exp().float(), target, atol=1e-7, rtol=0)
 
 
-def test_procedural_oracle_symmetries_are_rotations_with_the_identity_first():
-    mixtures = procedural_oracle_symmetries()
+def test_symmetry_mixtures_are_rotations_with_the_identity_first():
+    from kipode.objects import default_objects
+
+    mixtures = symmetry_mixtures(default_objects())
     assert set(mixtures) == {2, 4}  # the clamp's half turn and the bowl's turns; the others show no symmetry
     for S in mixtures.values():
         torch.testing.assert_close(S[0], torch.eye(3, dtype=S.dtype))

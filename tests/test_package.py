@@ -44,3 +44,29 @@ def test_from_kipode_import_render_is_the_function_in_a_fresh_process():
             "print(callable(render), render is kipode.render, type(kipode.rendering).__name__)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "True", "module"]
+
+
+def test_no_module_imports_another_modules_private_name():
+    """One job per module: a name shared between modules is public where it lives (dunders aside)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(kipode.__file__).parent
+    bad = []
+    for path in root.rglob("*.py"):
+        module = ".".join(("kipode", *path.relative_to(root).with_suffix("").parts)).removesuffix(".__init__")
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("kipode"):
+                private = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                if private and node.module != module:
+                    bad.append(f"{path.relative_to(root)}:{node.lineno} imports {private} from {node.module}")
+    assert bad == []
+
+
+def test_module_sizes_stay_small():
+    from pathlib import Path
+
+    root = Path(kipode.__file__).parent
+    lines = {p.relative_to(root).as_posix(): len(p.read_text().splitlines()) for p in root.rglob("*.py")}
+    assert lines["evaluate.py"] < 600 and lines["train.py"] < 600
+    assert {name: n for name, n in lines.items() if n > 850} == {}

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from kipode import ShapeError, so3
-from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
-from tests.likelihood_helpers import one_thread  # noqa: F401  (autouse: one intra-op thread)
+from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES, one_thread  # noqa: F401  (autouse: one intra-op thread)
 
 GEN = lambda seed: torch.Generator().manual_seed(seed)  # noqa: E731
 
@@ -211,3 +210,22 @@ def test_quaternion_convention_is_xyzw():
     torch.testing.assert_close(half_turn_z, torch.diag(torch.tensor([-1.0, -1.0, 1.0])), atol=1e-6, rtol=0)
     with pytest.raises(ShapeError, match="quat"):
         so3.quat_to_rotmat(torch.zeros(3))
+
+
+def test_random_rotations_from_a_numpy_generator():
+    """The synthetic data draws its poses from numpy generators: proper rotations, uniform, four
+    normal draws each (so the rest of an image's stream does not depend on how they are converted)."""
+    import numpy as np
+
+    from kipode.so3 import random_rotations
+
+    rng = np.random.default_rng(0)
+    R = random_rotations(20000, generator=rng, dtype=torch.float64)
+    assert R.shape == (20000, 3, 3) and R.dtype == torch.float64
+    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R))
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(20000, dtype=torch.float64))
+    assert float(R.mean(0).abs().max()) < 0.02  # E[R] = 0 under the Haar measure
+    rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
+    random_rotations(3, generator=rng_a)
+    rng_b.normal(size=(3, 4))
+    assert rng_a.random() == rng_b.random()

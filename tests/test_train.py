@@ -1,4 +1,5 @@
-"""Tests of kipode.train and ``python -m kipode train``: learning, exact resuming, records, the CLI.
+"""Tests of kipode.train, kipode.data.training_set and ``python -m kipode train``: learning, exact
+resuming, the training state, validation, records, the datasets, the CLI.
 
 Most tests drive :func:`kipode.train.fit` with a small fake Dataset whose items have the format of
 :class:`kipode.data.crops.CropDataset` (images of coloured blobs at the keypoints, Gaussian targets).
@@ -15,18 +16,29 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
+from kipode.checkpoint import (
+    export_model,
+    init_from_checkpoint,
+    load_checkpoint,
+    load_model,
+    model_metadata,
+    save_checkpoint,
+)
 from kipode.cli import main
-from kipode.checkpoint import load_checkpoint, load_model, save_checkpoint
 from kipode.data.crops import target_entropy
-from kipode.model import KeypointUNet
+from kipode.distribution import rotation_distribution
+from kipode.evaluate import EvalCase, evaluate_cases
+from kipode.model import KeypointUNet, predict_log_heatmaps
 from kipode.train import (
     TrainConfig,
+    TrainState,
+    _collate,
     _lr_factor,
     _rng_state,
     _set_rng_state,
-    export_model,
     fit,
-    init_from_checkpoint,
+    quick_config,
+    train_step,
     validate,
 )
 
@@ -262,7 +274,6 @@ def test_rng_state_round_trip():
 
 
 def test_validate_flat_heatmaps_give_the_uniform_score():
-    pytest.importorskip("kipode.distribution")
     data = FakeCrops(4)
     net = _net()
     with torch.no_grad():
@@ -271,6 +282,87 @@ def test_validate_flat_heatmaps_give_the_uniform_score():
     res = validate(net, [data[i] for i in range(4)], data.keypoints, recursion=0, names={1: "a", 2: "b"})
     assert set(res["objects"]) == {"a", "b"} and res["n"] == 4
     assert res["mean_ll"] == pytest.approx(-math.log(math.pi**2), abs=1e-4)
+
+
+def test_validate_equals_the_evaluation_protocol():
+    data = FakeCrops(6)
+    items = [data[i] for i in range(6)]
+    for it in items[::2]:
+        del it["t"]  # validation items may lack the true position: only R and t_est count
+    net, names = _net(seed=3), {1: "a", 2: "b"}
+    res = validate(net, items, data.keypoints, recursion=1, names=names)
+    assert res["n"] == 6 and res["seconds"] > 0 and res["infer_images_per_s"] > 0
+    log_h = predict_log_heatmaps(net, torch.stack([it["image"] for it in items]),
+                                 torch.tensor([it["obj_id"] for it in items]))
+    cases = [EvalCase(names[it["obj_id"]], lh, data.keypoints[it["obj_id"]], it["K"], it["t_est"], it["R"],
+                      it.get("t", it["t_est"])) for it, lh in zip(items, log_h)]
+    ref = evaluate_cases(cases, recursion=1, progress=False)
+    assert res["objects"] == ref.per_object_mean_ll() and res["mean_ll"] == ref.mean_ll
+    # and a second way: each crop's distribution read at the true rotation, meaned per object
+    lls = {"a": [], "b": []}
+    for it, lh in zip(items, log_h):
+        dist = rotation_distribution(lh, data.keypoints[it["obj_id"]], it["K"], it["t_est"], recursion=1)
+        lls[names[it["obj_id"]]].append(float(dist.log_likelihood(it["R"])))
+    assert res["objects"] == pytest.approx({k: np.mean(v) for k, v in lls.items()}, abs=1e-9)
+
+
+def test_train_state_save_and_restore_continue_exactly(tmp_path):
+    data = FakeCrops(16)
+    batches = [_collate([data[i] for i in range(j, j + 4)]) for j in range(0, 16, 4)]
+
+    def fresh(seed):
+        net = _net(seed=seed).train()
+        return TrainState.start(net, lr=3e-3, weight_decay=1e-4, total_steps=8, steps_per_epoch=4)
+
+    state = fresh(0)
+    for b in batches[:2]:
+        train_step(state, b)
+    assert (state.step, state.step_in_epoch) == (2, 2)
+    meta = model_metadata(state.model, data.keypoints, crop_size=R_CROP, history=state.history)
+    state.save(tmp_path / "last.pt", meta)
+    opt_at_save = {i: {k: v.clone() for k, v in st.items()}
+                   for i, st in state.optimizer.state_dict()["state"].items()}
+    draws = (torch.rand(3), np.random.rand(2), random.random())  # noqa: NPY002 - the global RNG is saved
+    straight = [train_step(state, b) for b in batches[2:]]
+
+    restored = fresh(9)
+    torch.manual_seed(123)
+    restored.restore(tmp_path / "last.pt", crop_size=R_CROP, log=_quiet)
+    assert (restored.step, restored.epoch, restored.step_in_epoch) == (2, 0, 2)
+    for i, st in restored.optimizer.state_dict()["state"].items():
+        assert all(torch.equal(v, opt_at_save[i][k]) for k, v in st.items()), i
+    again = (torch.rand(3), np.random.rand(2), random.random())  # noqa: NPY002
+    assert torch.equal(draws[0], again[0]) and np.array_equal(draws[1], again[1]) and draws[2] == again[2]
+    assert [train_step(restored, b) for b in batches[2:]] == straight
+    assert restored.scheduler.get_last_lr() == state.scheduler.get_last_lr()
+    for (k, a), b in zip(state.model.state_dict().items(), restored.model.state_dict().values()):
+        assert torch.equal(a, b), k
+    save_checkpoint(tmp_path / "model.pt", state.model, meta)
+    with pytest.raises(ValueError, match="holds no training state"):
+        fresh(0).restore(tmp_path / "model.pt", crop_size=R_CROP)
+    with pytest.raises(ValueError, match="crop_size=32, this run has 64"):
+        fresh(0).restore(tmp_path / "last.pt", crop_size=64)
+
+
+def test_make_datasets_uses_the_objects_keypoints(tmp_path):
+    import kipode.train
+    from kipode.data import training_set
+    from kipode.keypoints import object_keypoints
+    from kipode.objects import make_object
+
+    assert kipode.train.make_datasets is training_set.make_datasets
+    assert (kipode.train.TRAIN_SEED_OFFSET, kipode.train.VAL_SEED_OFFSET) == (10_000, 20_000)
+    lines = []
+    config = quick_config(out=str(tmp_path), progress=False)
+    train_set, val_items, keypoints, names = training_set.make_datasets(config, log=lines.append)
+    objs = [make_object(n) for n in config.objects]
+    expected = object_keypoints(objs, n=config.n_keypoints, seed=0)
+    assert names == {o.obj_id: o.name for o in objs} and sorted(keypoints) == sorted(expected)
+    for i, kp in keypoints.items():
+        assert kp.dtype == torch.float32 and torch.equal(kp, expected[i]), i
+    assert len(train_set) > 0 and train_set[0]["image"].shape == (3, config.crop_size, config.crop_size)
+    assert 1 <= len(val_items) <= len(objs) and all(it["obj_id"] in keypoints for it in val_items)
+    assert any(line.startswith("synthetic data ready in") for line in lines)
 
 
 def test_cli_quick_run(tmp_path, capsys):

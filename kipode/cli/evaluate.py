@@ -64,13 +64,12 @@ def _crop_dataset(records, keypoints, crop_size: int, seed: int):
 
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
-    from kipode.checkpoint import keypoints_from_meta, load_model, names_from_meta
-    from kipode.data.bop import BopDataset
+    from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
+    from kipode.data.bop import BopDataset, dataset_objects
     from kipode.data.testset import synthetic_test_set
     from kipode.evaluate import evaluate_cases, make_cases
-    from kipode.keypoints import default_keypoints
-    from kipode.objects import procedural_names
-    from kipode.oracle import procedural_oracle_symmetries
+    from kipode.keypoints import object_keypoints
+    from kipode.oracle import symmetry_mixtures
 
     progress = not args.no_progress
     approx = parse_approx(args.approx)
@@ -85,35 +84,38 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--oracle: the Gaussians' width must be a positive number of pixels, "
                          f"got {args.oracle}")
     t0 = time.perf_counter()
-    if args.oracle is not None:
-        model, meta = None, None
-        keypoints = default_keypoints()
-        crop_size = 64
-        source = f"{'symmetric ' if args.oracle_symmetric else ''}oracle heatmaps (sigma {args.oracle:g} px)"
-    else:
-        model, meta = load_model(args.checkpoint)
-        keypoints = keypoints_from_meta(meta)
-        crop_size = int(meta.get("crop_size", 64))
-        source = f"model {args.checkpoint or 'shipped default'}"
     if args.dataset == "synthetic":
         root = synthetic_test_set(args.seed, args.images_per_object, progress=progress)
     else:
         root = Path(args.dataset)
         if not root.is_dir():
             raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
-    records = [r for r in BopDataset(root, split=args.split) if int(r.obj_id) in keypoints]
-    if not records:
-        raise ValueError(f"--dataset: {root} ({args.split}) has no usable records of the objects "
-                         f"{sorted(keypoints)}")
+    dataset = BopDataset(root, split=args.split)
+    if not len(dataset):
+        raise ValueError(f"--dataset: {root} ({args.split}) has no usable records")
+    objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
+    names = {o.obj_id: o.name for o in objects}
+    if args.oracle is not None:
+        model, meta = None, None
+        keypoints = object_keypoints(objects)
+        crop_size = 64
+        source = f"{'symmetric ' if args.oracle_symmetric else ''}oracle heatmaps (sigma {args.oracle:g} px)"
+    else:
+        model, meta = load_model(args.checkpoint)
+        check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
+        keypoints = keypoints_from_meta(meta)
+        crop_size = int(meta.get("crop_size", 64))
+        source = f"model {args.checkpoint or 'shipped default'}"
     t_data = time.perf_counter() - t0
     # Crop i is drawn from (seed, i) over the whole split, so an image's crop does not depend on
     # how many images are asked for; make_cases cuts only the first crops of each object.
-    crops = _crop_dataset(records, keypoints, crop_size, args.seed)
+    crops = _crop_dataset(list(dataset), keypoints, crop_size, args.seed)
     t1 = time.perf_counter()
     cases = make_cases(crops, keypoints, model=model, images_per_object=args.images_per_object,
                        oracle_sigma=args.oracle if args.oracle is not None else 1.0,
-                       oracle_symmetries=procedural_oracle_symmetries() if args.oracle_symmetric else None,
-                       names={**procedural_names(), **names_from_meta(meta)}, progress=progress)
+                       oracle_symmetries=symmetry_mixtures(objects) if args.oracle_symmetric else None,
+                       names=names, symmetries={o.obj_id: o.symmetries() for o in objects},
+                       progress=progress)
     t_heat = time.perf_counter() - t1
     result = evaluate_cases(cases, recursion=args.recursion, approx=approx, seed=args.seed,
                             translation_steps=args.translation_steps, progress=progress)

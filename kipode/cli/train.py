@@ -51,8 +51,8 @@ def add_parser(sub) -> None:
                    help="DataLoader worker processes; 0 keeps --resume exact (default: %(default)s)")
     p.add_argument("--no-augment", dest="augment", action="store_false", help="turn augmentations off")
     p.add_argument("--sigma", type=float, default=d.sigma,
-                   help="target Gaussian std in pixels (default: %(default)s, the paper's; the shipped "
-                        "model's last two stages used 0.25, see data/models/README.md)")
+                   help="std of the target Gaussians in pixels; their blur stays in the heatmaps and so in "
+                        "the pose distribution (default: %(default)s, the paper's)")
     p.add_argument("--pretrained", default=None,
                    help="local torchvision resnet18 state_dict (.pth) for the encoder; width 1 only")
     p.add_argument("--init", default=None,

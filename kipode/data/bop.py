@@ -35,9 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from kipode.data.bop_io import parse_camera, parse_pose, read_image, read_json
-from kipode.objects import load_mesh
+from kipode.objects import ObjectModel, load_mesh
 
-__all__ = ["BopRecord", "BopDataset"]
+__all__ = ["BopRecord", "BopDataset", "dataset_objects", "find_models_dir"]
 
 _MODEL_DIRS = ("models", "models_cad", "models_eval", "models_fine", "models_reconst")
 
@@ -180,13 +180,15 @@ class BopDataset:
         self.max_occlusion = max_occlusion
 
         # Models and their info (optional for reading poses, required to check obj ids).
-        folder = None
-        for name in ([models_dir] if models_dir else _MODEL_DIRS):
-            if (self.root / name).is_dir():
-                folder = self.root / name
-                break
-        if models_dir and folder is None:
-            raise FileNotFoundError(f"{self.root / models_dir}: models folder not found")
+        if models_dir:
+            folder = self.root / models_dir
+            if not folder.is_dir():
+                raise FileNotFoundError(f"{folder}: models folder not found")
+        else:
+            try:
+                folder = find_models_dir(self.root)
+            except FileNotFoundError:
+                folder = None  # poses can be read without models; obj_ids are then not checked
         self.models_info: dict[int, dict] = {}
         if folder is not None and (folder / "models_info.json").exists():
             raw = read_json(folder / "models_info.json")
@@ -299,3 +301,54 @@ class BopDataset:
     def __repr__(self) -> str:
         return (f"BopDataset({str(self.root)!r}, split={self.split!r}: {len(self)} of {self.n_instances} "
                 f"instances kept, objects {self.obj_ids})")
+
+
+def find_models_dir(root) -> Path:
+    """The models folder of a BOP dataset: the first of ``models``, ``models_cad``, ... under ``root``.
+
+    Raises:
+        FileNotFoundError: naming ``root`` and the folder names looked for.
+    """
+    root = Path(root)
+    for name in _MODEL_DIRS:
+        if (root / name).is_dir():
+            return root / name
+    raise FileNotFoundError(f"{root}: has no models folder (looked for {', '.join(_MODEL_DIRS)})")
+
+
+def dataset_objects(root, *, names: dict[int, str] | None = None, obj_ids=None) -> list[ObjectModel]:
+    """The objects a BOP dataset brings: its own meshes, symmetries and names, never another's.
+
+    * A dataset written by :func:`kipode.data.synthetic.write_dataset` records the objects it shows
+      (``kipode_synthetic.json`` in each split): kipode's procedural objects come back as
+      :func:`kipode.objects.make_object` builds them (the exact meshes, so the same keypoints as
+      the shipped model's); other objects (``render --models``) keep their recorded names.
+    * Any other dataset: :func:`kipode.objects.load_bop_objects` on its models folder (names from
+      ``names``, or :data:`kipode.objects.BOP_OBJECT_NAMES` for a known dataset, else ``obj_XXXXXX``).
+
+    Args:
+        root: the dataset folder.
+        names: obj_id -> name, overriding the recorded or known names.
+        obj_ids: only these objects (default: all the dataset has).
+
+    Returns:
+        ``ObjectModel`` objects sorted by obj_id.
+    """
+    from kipode.objects import OBJECT_NAMES, load_bop_objects, make_object
+
+    root = Path(root)
+    recorded: dict[int, str] = {}
+    for settings in sorted(root.glob("*/kipode_synthetic.json")):
+        recorded.update({int(k): str(v) for k, v in read_json(settings).get("objects", {}).items()})
+    want = None if obj_ids is None else {int(i) for i in obj_ids}
+    procedural = {i: n for i, n in recorded.items() if n in OBJECT_NAMES and OBJECT_NAMES.index(n) + 1 == i}
+    if recorded and set(procedural) == set(recorded) and not names:
+        ids = sorted(procedural if want is None else want)
+        missing = sorted(set(ids) - set(procedural))
+        if missing:
+            raise ValueError(f"obj_ids: {missing} are not in the dataset {root}; it shows "
+                             f"{sorted(procedural)}")
+        return [make_object(procedural[i]) for i in ids]
+    label = {**recorded, **(names or {})} or None
+    ids = None if want is None else sorted(want)
+    return load_bop_objects(find_models_dir(root), names=label, obj_ids=ids)

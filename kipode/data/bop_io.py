@@ -22,7 +22,8 @@ import trimesh
 
 from kipode._io import atomic_path, atomic_write_bytes, atomic_write_text
 
-__all__ = ["read_json", "write_json_atomic", "parse_pose", "parse_camera", "write_ply", "read_image",
+__all__ = ["ROTATION_TOLERANCE", "read_json", "write_json_atomic", "parse_pose", "parse_camera", "write_ply",
+           "read_image",
            "write_image"]
 
 
@@ -56,8 +57,32 @@ def _numbers(value, n: int, where: str, key: str) -> np.ndarray:
     return arr
 
 
+#: The largest ``|R R^T - I|`` (any entry) accepted from an annotation. Real annotations are rounded
+#: (LM-O reaches about 1e-2, det 1.014); a matrix further off is an error, not rounding.
+ROTATION_TOLERANCE = 0.05
+
+
+def _nearest_rotation(R: np.ndarray, where: str) -> np.ndarray:
+    """The rotation nearest to an annotated ``R`` (3, 3) (SVD), after checking it is one up to rounding.
+
+    Raises ValueError naming ``where`` when ``|R R^T - I|`` exceeds :data:`ROTATION_TOLERANCE` or
+    ``det R <= 0`` (a reflection or a degenerate matrix).
+    """
+    from kipode.so3 import project_to_so3  # here: only the readers of poses load the rotation module
+
+    err = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if err > ROTATION_TOLERANCE or det <= 0:
+        raise ValueError(f"{where}: 'cam_R_m2c' is not a rotation matrix (max |R R^T - I| = {err:.3g}, "
+                         f"allowed {ROTATION_TOLERANCE}; det = {det:.3g}, must be > 0)")
+    return project_to_so3(R).numpy()
+
+
 def parse_pose(entry: dict, where: str) -> tuple[np.ndarray, np.ndarray, int]:
     """``(R (3, 3), t (3,) metres, obj_id)`` from one ``scene_gt.json`` entry, checked.
+
+    Real annotations are rounded to a few digits: ``R`` is returned as the nearest rotation
+    (orthonormal to float precision); a matrix that is no rotation up to rounding is an error.
 
     Raises ValueError naming ``where`` for missing keys, a matrix that is not a rotation, or a
     translation that looks like metres (BOP files hold millimetres).
@@ -70,9 +95,7 @@ def parse_pose(entry: dict, where: str) -> tuple[np.ndarray, np.ndarray, int]:
             raise ValueError(f"{where}: missing key {key!r}")
     R = _numbers(entry["cam_R_m2c"], 9, where, "cam_R_m2c").reshape(3, 3)
     t_mm = _numbers(entry["cam_t_m2c"], 3, where, "cam_t_m2c")
-    # Annotations are stored with a few digits; allow that rounding but catch non-rotations.
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
-        raise ValueError(f"{where}: 'cam_R_m2c' is not a rotation matrix (R R^T != I or det < 0)")
+    R = _nearest_rotation(R, where)
     if np.linalg.norm(t_mm) < 10.0:
         raise ValueError(f"{where}: 'cam_t_m2c' = {t_mm.tolist()} is under 10 mm from the camera: BOP stores "
                          "millimetres, these values look like metres")

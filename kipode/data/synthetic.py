@@ -39,6 +39,7 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
+import torch
 import trimesh
 from tqdm.auto import tqdm
 
@@ -61,12 +62,10 @@ POOL_MIN_IMAGES = 200
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A rotation drawn uniformly (Haar measure) from a unit quaternion with Gaussian entries."""
-    q = rng.normal(size=4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    """A rotation ``(3, 3)`` float64 drawn uniformly from ``rng`` (:func:`kipode.so3.random_rotations`)."""
+    from kipode.so3 import random_rotations  # here: render workers import healpy only when they draw
+
+    return random_rotations(1, generator=rng, dtype=torch.float64)[0].numpy()
 
 
 def random_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:

@@ -1,0 +1,141 @@
+"""The settings of a training run: :class:`TrainConfig` (the options of ``python -m kipode train``).
+
+A config is a plain dataclass: everything a run depends on, checked by :meth:`TrainConfig.check`
+(a ``ValueError`` naming the first bad option), stored in every checkpoint the run writes.
+:func:`quick_config` gives the settings of quick mode (a few steps on a tiny set, for tests).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+__all__ = ["TrainConfig", "quick_config", "PRECISIONS"]
+
+#: The values of ``TrainConfig.precision``.
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (the command line's options).
+
+    Attributes:
+        dataset: ``"synthetic"`` (kipode's procedural objects, written under ``<out>/synthetic``)
+            or the root of a BOP dataset.
+        out: output folder (checkpoints, history, loss curve).
+        epochs: passes over the training crops.
+        batch_size: crops per step.
+        crop_size: crop side r in pixels, a multiple of 32.
+        width: channel multiplier of the U-Net (1.0 = the paper's ResNet-18 U-Net).
+        lr: peak learning rate of AdamW.
+        weight_decay: AdamW's decoupled weight decay.
+        seed: seeds the weights, the batch order, the augmentations and the synthetic data.
+        device: ``"cpu"``, ``"cuda"`` or ``"mps"``.
+        resume: continue from ``<out>/last.pt`` when it exists.
+        quick: a handful of steps on a tiny set (tests, notebooks); also on under ``quick_mode()``.
+        objects: names of the procedural objects for ``dataset="synthetic"`` (default: all).
+        images_per_object: synthetic training instances per object (images hold 1 to 3 objects,
+            so about ``images_per_object * n_objects / 2`` images are rendered).
+        val_images_per_object: validation crops per object.
+        val_every: validate every this many steps (0: only at each epoch's end).
+        val_recursion: HEALPix recursion of the validation grid.
+        checkpoint_minutes: write ``last.pt`` at least this often.
+        log_every: print a line every this many steps.
+        max_steps: stop after this many steps in all (``None``: run all epochs).
+        threads: ``torch.set_num_threads`` (``None``: leave torch's default).
+        workers: DataLoader worker processes.
+        augment: the paper's training augmentations.
+        n_keypoints: keypoints per object (paper: 16).
+        sigma: standard deviation of the target Gaussians in pixels (paper: 1). Its blur stays in the
+            heatmaps and so in the pose distribution.
+        pretrained: a local torchvision ``resnet18`` state_dict for the encoder (width 1 only).
+        init: a kipode checkpoint (``model.pt``) whose weights the run starts from (fine-tuning,
+            e.g. on more data); the optimizer and learning-rate schedule start afresh.
+        export: also write the final model (and its curve and history) to this ``.pt`` path.
+        half: store the exported model's weights as float16.
+        precision: ``"auto"`` (float16 autocast on CUDA, float32 elsewhere), ``"bf16"`` (bfloat16
+            autocast, CPU or CUDA) or ``"fp32"``.
+        train_split, val_split: BOP split names of a dataset folder (``val_split`` missing:
+            the last 5 % of the training images' crops are held out).
+        cache_gb: keep up to this many GB of decoded training images in memory.
+        plot: draw ``loss_curve.png`` (at the end, and at epoch ends at most once a minute).
+        progress: show tqdm progress bars (training steps, writing the synthetic data); the log
+            lines are printed either way.
+    """
+
+    dataset: str = "synthetic"
+    out: str = "runs/train"
+    epochs: int = 10
+    batch_size: int = 32
+    crop_size: int = 64
+    width: float = 0.5
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    device: str = "cpu"
+    resume: bool = False
+    quick: bool = False
+    objects: list[str] | None = None
+    images_per_object: int = 400
+    val_images_per_object: int = 8
+    val_every: int = 500
+    val_recursion: int = 2
+    checkpoint_minutes: float = 5.0
+    log_every: int = 50
+    max_steps: int | None = None
+    threads: int | None = None
+    workers: int = 0
+    augment: bool = True
+    n_keypoints: int = 16
+    sigma: float = 1.0
+    pretrained: str | None = None
+    init: str | None = None
+    export: str | None = None
+    half: bool = False
+    precision: str = "auto"
+    train_split: str = "train"
+    val_split: str = "val"
+    cache_gb: float = 4.0
+    plot: bool = True
+    progress: bool = True
+
+    def check(self) -> TrainConfig:
+        """Raise a ``ValueError`` naming the first bad option; return self."""
+        for name in ("epochs", "batch_size", "crop_size", "n_keypoints", "images_per_object", "log_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}: must be a positive int, got {v!r}")
+        if self.crop_size % 32:
+            raise ValueError(f"crop_size: must be a multiple of 32 (the encoder's stride), "
+                             f"got {self.crop_size}")
+        if not 0 < self.width <= 4:
+            raise ValueError(f"width: must be in (0, 4], got {self.width}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr: must be positive, got {self.lr}")
+        if self.device not in ("cpu", "cuda", "mps") and not self.device.startswith("cuda:"):
+            raise ValueError(f"device: must be 'cpu', 'cuda' or 'mps', got {self.device!r}")
+        if self.val_every < 0 or self.val_images_per_object < 0 or self.workers < 0:
+            raise ValueError("val_every, val_images_per_object and workers must be >= 0")
+        if not 0 <= self.val_recursion <= 4:
+            raise ValueError(f"val_recursion: must be in 0..4, got {self.val_recursion}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision: must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps: must be a positive int or None, got {self.max_steps}")
+        return self
+
+
+def quick_config(**overrides) -> TrainConfig:
+    """The settings of quick mode: two objects, a few tiny crops, a few steps (seconds on a CPU).
+
+    Example:
+        >>> c = quick_config(out="/tmp/x")
+        >>> c.crop_size, c.width, c.max_steps
+        (32, 0.25, 4)
+    """
+    base = dict(objects=["box", "clamp"], images_per_object=3, val_images_per_object=1, epochs=4,
+                batch_size=4, crop_size=32, width=0.25, max_steps=4, val_every=0, val_recursion=0,
+                log_every=1, quick=True, n_keypoints=16)
+    base.update(overrides)
+    return TrainConfig(**base)
