@@ -49,6 +49,7 @@ __all__ = [
     "default_model_path",
     "names_from_meta",
     "check_objects_match",
+    "init_backbone_from_checkpoint",
     "save_checkpoint",
     "load_checkpoint",
     "load_model",
@@ -374,6 +375,36 @@ def init_from_checkpoint(model: KeypointUNet, path: str | Path, *, crop_size: in
         if not torch.allclose(theirs[int(i)], torch.as_tensor(kp, dtype=torch.float32), atol=1e-6):
             raise ValueError(f"{path}: object {i}'s keypoints differ from this run's")
     model.load_state_dict(ckpt["state_dict"])
+    return meta
+
+
+def init_backbone_from_checkpoint(model: KeypointUNet, path: str | Path) -> dict:
+    """Load a trained model's encoder and decoder into ``model``, whatever objects either serves.
+
+    The per-object head (``head.*``: N channels per object) is left as it is, so a network for new
+    objects (a real dataset's) starts from features learnt on others. The widths must match.
+
+    Args:
+        model: the network to load the weights into (in place).
+        path: a kipode checkpoint.
+
+    Returns:
+        The checkpoint's metadata.
+
+    Raises:
+        ValueError: naming ``path`` when its width or keypoint count differs from ``model``'s.
+    """
+    path = Path(path)
+    ckpt = load_checkpoint(path, map_location="cpu")
+    meta = ckpt["meta"]
+    for key, want in (("width", model.width), ("n_keypoints", model.n_keypoints)):
+        if meta[key] != want:
+            raise ValueError(f"{path}: was trained with {key}={meta[key]}, this run has {want}")
+    trunk = {k: v for k, v in ckpt["state_dict"].items() if not k.startswith("head.")}
+    missing, unexpected = model.load_state_dict(trunk, strict=False)
+    if unexpected or any(not k.startswith("head.") for k in missing):
+        raise ValueError(f"{path}: its network differs beyond the head (missing {missing}, "
+                         f"unexpected {unexpected})")
     return meta
 
 

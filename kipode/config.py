@@ -50,6 +50,8 @@ class TrainConfig:
         sigma: standard deviation of the target Gaussians in pixels (paper: 1). Its blur stays in the
             heatmaps and so in the pose distribution.
         pretrained: a local torchvision ``resnet18`` state_dict for the encoder (width 1 only).
+        init_backbone: a kipode checkpoint whose encoder and decoder the run starts from, whatever
+            its objects (the per-object head starts afresh): new objects, e.g. a real dataset's.
         init: a kipode checkpoint (``model.pt``) whose weights the run starts from (fine-tuning,
             e.g. on more data); the optimizer and learning-rate schedule start afresh.
         export: also write the final model (and its curve and history) to this ``.pt`` path.
@@ -91,6 +93,7 @@ class TrainConfig:
     sigma: float = 1.0
     pretrained: str | None = None
     init: str | None = None
+    init_backbone: str | None = None
     export: str | None = None
     half: bool = False
     precision: str = "auto"

@@ -556,9 +556,9 @@ def load_bop_objects(models_dir, *, names: dict[int, str] | None = None, obj_ids
 
     Args:
         models_dir: the dataset's ``models/`` folder (or ``models_cad/``, ...).
-        names: obj_id -> name. Default: :data:`BOP_OBJECT_NAMES` of the dataset when the folder
-            above ``models_dir`` is named like a known dataset (``lmo``, ``lm``), else
-            ``obj_XXXXXX``.
+        names: obj_id -> name. Default: the folder's ``kipode_objects.json`` (kipode's writer puts
+            one there), else :data:`BOP_OBJECT_NAMES` of the dataset when the folder above
+            ``models_dir`` is named like a known dataset (``lmo``, ``lm``), else ``obj_XXXXXX``.
         obj_ids: load only these objects (default: every entry of ``models_info.json``).
 
     Returns:
@@ -584,6 +584,8 @@ def load_bop_objects(models_dir, *, names: dict[int, str] | None = None, obj_ids
     unknown = sorted(set(ids) - set(infos))
     if unknown:
         raise ValueError(f"obj_ids: {unknown} are not in {info_path}; available: {sorted(infos)}")
+    if names is None and (folder / "kipode_objects.json").is_file():  # written beside kipode's models
+        names = {int(k): str(v) for k, v in read_json(folder / "kipode_objects.json").items()}
     if names is None:
         names = BOP_OBJECT_NAMES.get(folder.resolve().parent.name.lower(), {})
     out = []

@@ -54,6 +54,7 @@ from kipode._io import atomic_write_text
 from kipode.checkpoint import (
     check_same_network,
     export_model,
+    init_backbone_from_checkpoint,
     init_from_checkpoint,
     load_checkpoint,
     model_metadata,
@@ -549,7 +550,7 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     if config.quick or quick_mode():
         config = dataclasses.replace(quick_config(), **{k: getattr(config, k) for k in
                                                         ("out", "seed", "device", "resume", "dataset",
-                                                         "plot", "progress", "init")})
+                                                         "plot", "progress", "init", "init_backbone")})
     log = log or (lambda s: tqdm.write(s, file=sys.stderr))
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -562,6 +563,10 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     model = KeypointUNet(sorted(keypoints), config.n_keypoints, width=config.width)
     if config.pretrained:
         load_imagenet_weights(model, config.pretrained)
+    if config.init_backbone and not (config.resume and _last_checkpoint(config).is_file()):
+        init_meta = init_backbone_from_checkpoint(model, config.init_backbone)
+        log(f"init: encoder and decoder from {config.init_backbone} (its objects "
+            f"{[o['name'] for o in init_meta['objects']]}); the head starts afresh")
     if config.init:
         if config.resume and _last_checkpoint(config).is_file():
             log(f"init: {config.init} is not used, the run resumes from {_last_checkpoint(config)}")

@@ -241,8 +241,37 @@ def test_metres_instead_of_millimetres(copy):
 
 def test_not_a_rotation(copy):
     _edit(_scene(copy) / "scene_gt.json", lambda d: d["0"][0].update(cam_R_m2c=[2, 0, 0, 0, 1, 0, 0, 0, 1]))
-    with pytest.raises(ValueError, match="not a rotation"):
+    with pytest.raises(ValueError, match="scene_gt.json image 0 entry 0: 'cam_R_m2c' is not a rotation"):
         BopDataset(copy, split="train")
+    reflection = [-1, 0, 0, 0, 1, 0, 0, 0, 1]  # orthonormal, but det = -1
+    _edit(_scene(copy) / "scene_gt.json", lambda d: d["0"][0].update(cam_R_m2c=reflection))
+    with pytest.raises(ValueError, match="det = -1"):
+        BopDataset(copy, split="train")
+
+
+def test_rounded_rotations_are_projected_onto_so3(copy):
+    """Real annotations are rounded (LM-O: |R R^T - I| about 1e-2, det 1.014): the reader accepts
+    them and returns the nearest rotation, orthonormal to float precision."""
+    gen = np.random.default_rng(0)
+    before = {}
+
+    def perturb(d):
+        for k, entries in d.items():
+            for e in entries:
+                R = np.asarray(e["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
+                before[(int(k), len(before))] = R
+                e["cam_R_m2c"] = [float(x) for x in ((R * 1.005 + gen.uniform(-4e-3, 4e-3, (3, 3))).round(4)
+                                                     .reshape(-1))]
+
+    _edit(_scene(copy) / "scene_gt.json", perturb)
+    recs = list(BopDataset(copy, split="train", max_occlusion=None, scene_ids=[0]))
+    assert len(recs) == len(before) > 0
+    for r in recs:
+        assert np.abs(r.R @ r.R.T - np.eye(3)).max() < 1e-6 and abs(np.linalg.det(r.R) - 1) < 1e-6
+    rounded = list(BopDataset(copy, split="train", max_occlusion=None, scene_ids=[0]))
+    originals = list(before.values())
+    for r, R0 in zip(rounded, originals):
+        assert np.abs(r.R - R0).max() < 1e-2  # the nearest rotation is the one that was rounded
 
 
 def test_wrong_shapes_and_missing_keys(copy):
@@ -329,3 +358,54 @@ def test_render_cli_writes_a_readable_dataset_and_resumes(tmp_path, capsys):
     assert "3 images (1 new)" in capsys.readouterr().out
     assert main(args[:-3] + ["3", "3", "--images", "1"]) == 2
     assert "objects-per-image: MAX 3 exceeds the 2 objects" in capsys.readouterr().err
+
+
+def test_new_render_options_leave_earlier_datasets_unchanged(tmp_path):
+    """distance, background and distractors only enter the settings (and the draws) when used, so a
+    dataset written before them still resumes; when used, they do what they say."""
+    import kipode.data.synthetic as synthetic
+
+    base = synthetic._settings(OBJS, "train", 5, 160, 120, K_SMALL, (1, 3), (1, 2), (100.0, 250.0), "jpg",
+                               1000, False)
+    assert "distance" not in base and "background" not in base and "distractors" not in base
+    poses, out = _make_image(0, 5, OBJS, K_SMALL, 160, 120, (1, 3), (1, 2), (100.0, 250.0))
+    again, out2 = _make_image(0, 5, OBJS, K_SMALL, 160, 120, (1, 3), (1, 2), (100.0, 250.0), None, "simple",
+                              (0, 0))
+    assert np.array_equal(out.rgb, out2.rgb)
+    far = [t[2] for g in range(6) for _, _, t in
+           _make_image(g, 5, OBJS, K_SMALL, 160, 120, (1, 3), (0, 0), (100.0, 250.0), (0.9, 1.1))[0]]
+    assert all(0.9 <= z <= 1.1 for z in far)
+    args = (1, 5, OBJS, K_SMALL, 160, 120, (1, 2), (0, 0), (100.0, 250.0), None, "clutter")
+    plain_poses, _ = _make_image(*args, (0, 0))
+    busy_poses, busy = _make_image(*args, (2, 2))
+    # the annotated poses are drawn first, so distractors leave them alone; two more meshes are rendered
+    assert [(j, R.tolist(), t.tolist()) for j, R, t in busy_poses] == \
+        [(j, R.tolist(), t.tolist()) for j, R, t in plain_poses]
+    assert len(busy.masks) == len(busy_poses) + 2
+    with pytest.raises(ValueError, match="background"):
+        write_dataset(tmp_path, OBJS, n_images=1, background="photo", **SMALL)
+    with pytest.raises(ValueError, match="distance"):
+        write_dataset(tmp_path, OBJS, n_images=1, distance=(1.0, 0.5), **SMALL)
+
+
+def test_render_models_writes_a_dataset_of_those_objects(tmp_path, capsys):
+    """`render --models DIR` renders anyone's BOP objects; the dataset then brings them back by name."""
+    from kipode.cli import main
+    from kipode.data.bop import dataset_objects
+    from kipode.data.synthetic import write_models
+
+    models = write_models(tmp_path / "theirs", [make_object("clamp"), make_object("mug")])
+    camera = tmp_path / "camera.json"
+    camera.write_text(json.dumps({"fx": 266.7, "fy": 266.9, "cx": 79.5, "cy": 59.5, "width": 160, "height": 120}))
+    out = tmp_path / "synth"
+    rc = main(["render", "--models", str(models), "--objects", "clamp", "5", "--camera", str(camera),
+               "--distance", "400", "600", "--background", "clutter", "--distractors", "0", "1",
+               "--out", str(out), "--images", "3", "--objects-per-image", "1", "2", "--no-progress",
+               "--workers", "1"])
+    assert rc == 0 and "3 images" in capsys.readouterr().out
+    ds = BopDataset(out, split="train", max_occlusion=None)
+    assert set(ds.obj_ids) <= {2, 5} and all(0.39 < r.t[2] < 0.61 for r in ds)
+    assert ds[0].rgb.shape == (120, 160, 3)
+    assert [(o.obj_id, o.name) for o in dataset_objects(out)] == [(2, "clamp"), (5, "mug")]
+    assert main(["render", "--models", str(models), "--objects", "teapot", "--out", str(out)]) == 2
+    assert "unknown ['teapot']" in capsys.readouterr().err

@@ -161,3 +161,31 @@ def test_load_mesh_errors(tmp_path):
         load_mesh(bad)
     with pytest.raises(ValueError, match="units"):
         load_mesh(bad, units="cm")
+
+
+def test_load_bop_objects_reads_meshes_symmetries_and_names(tmp_path):
+    """A BOP models folder (here written by kipode's writer) comes back with its ids, names, sizes
+    and symmetries; errors name the file."""
+    import json
+
+    from kipode.data.synthetic import write_models
+    from kipode.objects import load_bop_objects
+
+    folder = write_models(tmp_path, [make_object("clamp"), make_object("bowl")])
+    objs = load_bop_objects(folder)
+    assert [(o.obj_id, o.name) for o in objs] == [(2, "clamp"), (4, "bowl")]
+    clamp, bowl = objs
+    assert clamp.symmetries().shape == (2, 3, 3) and len(bowl.continuous_axes) == 1
+    ref = make_object("clamp")
+    np.testing.assert_allclose(clamp.mesh.bounds, ref.mesh.bounds, atol=1e-6)  # metres, as written in mm
+    assert clamp.models_info["diameter"] == pytest.approx(ref.models_info["diameter"])
+    assert [o.name for o in load_bop_objects(folder, names={2: "c"}, obj_ids=[2])] == ["c"]
+    with pytest.raises(ValueError, match=r"obj_ids: \[7\] are not in"):
+        load_bop_objects(folder, obj_ids=[7])
+    info = json.loads((folder / "models_info.json").read_text())
+    info["2"]["symmetries_discrete"] = [[2.0] + [0.0] * 15]
+    (folder / "models_info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="entry 2: symmetries_discrete"):
+        load_bop_objects(folder)
+    with pytest.raises(FileNotFoundError, match="models_info.json"):
+        load_bop_objects(tmp_path / "nowhere")

@@ -58,6 +58,9 @@ def add_parser(sub) -> None:
     p.add_argument("--init", default=None,
                    help="start from the weights of this kipode model.pt (fine-tuning; the optimizer "
                         "and learning-rate schedule start afresh)")
+    p.add_argument("--init-backbone", default=None,
+                   help="start the encoder and decoder from this kipode model.pt, whatever its objects "
+                        "(the per-object head starts afresh)")
     p.add_argument("--cache-gb", type=float, default=d.cache_gb,
                    help="GB of decoded training images kept in memory (default: %(default)s)")
     p.add_argument("--export", default=None,

@@ -28,6 +28,7 @@ Example:
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +38,7 @@ import numpy as np
 from kipode.data.bop_io import parse_camera, parse_pose, read_image, read_json
 from kipode.objects import ObjectModel, load_mesh
 
-__all__ = ["BopRecord", "BopDataset", "dataset_objects", "find_models_dir"]
+__all__ = ["BopRecord", "BopDataset", "dataset_objects", "find_models_dir", "lmo_root", "LMO_DOWNLOAD"]
 
 _MODEL_DIRS = ("models", "models_cad", "models_eval", "models_fine", "models_reconst")
 
@@ -352,3 +353,34 @@ def dataset_objects(root, *, names: dict[int, str] | None = None, obj_ids=None) 
     label = {**recorded, **(names or {})} or None
     ids = None if want is None else sorted(want)
     return load_bop_objects(find_models_dir(root), names=label, obj_ids=ids)
+
+
+#: What to fetch when no LM-O is at hand (the BOP'19 test images, the models and the base files).
+LMO_DOWNLOAD = ("LM-O (Linemod-Occluded) in the BOP format: from the BOP benchmark's datasets page "
+                "(bop.felk.cvut.cz/datasets), lmo_base.zip, lmo_models.zip and lmo_test_bop19.zip, "
+                "unzipped into one folder; point KIPODE_BOP_ROOT at it")
+
+
+def lmo_root(*, required: bool = False) -> Path | None:
+    """The folder of a real LM-O dataset: ``$KIPODE_BOP_ROOT``, else ``shared/bop/lmo`` beside the
+    repository (the slice the developers and CI read in place: never copied into the repository).
+
+    Args:
+        required: raise instead of returning ``None`` when neither exists.
+
+    Returns:
+        The folder (holding ``models/`` and ``test/``), or ``None``.
+
+    Raises:
+        FileNotFoundError: with ``required=True``, saying what to download (:data:`LMO_DOWNLOAD`).
+    """
+    env = os.environ.get("KIPODE_BOP_ROOT")
+    candidates = [Path(env).expanduser()] if env else []
+    candidates.append(Path(__file__).resolve().parents[3] / "shared" / "bop" / "lmo")
+    for root in candidates:
+        if (root / "models").is_dir() and (root / "test").is_dir():
+            return root
+    if required:
+        looked = ", ".join(str(c) for c in candidates)
+        raise FileNotFoundError(f"no LM-O dataset found (looked in {looked}); download {LMO_DOWNLOAD}")
+    return None

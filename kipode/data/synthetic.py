@@ -30,6 +30,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 import time
@@ -45,7 +46,7 @@ from tqdm.auto import tqdm
 
 from kipode._checks import is_positive_int
 from kipode.data.bop_io import read_json, write_image, write_json_atomic, write_ply
-from kipode.objects import ObjectModel, default_objects
+from kipode.objects import OBJECT_NAMES, ObjectModel, default_objects
 from kipode.rendering import random_light, render_scene
 
 __all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "random_background",
@@ -121,6 +122,49 @@ def random_background(rng: np.random.Generator, width: int, height: int) -> np.n
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def clutter_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A busy (H, W, 3) uint8 background, closer to a real desk than :func:`random_background`.
+
+    A :func:`random_background` base under 40 to 160 shapes at every scale (filled and outlined
+    rectangles, ellipses, thick lines), a few pasted patches of other random backgrounds (textures
+    cut at random), then a slight blur: edges and textures everywhere, so that a network cannot
+    find the object as "the only thing that is not flat".
+    """
+    img = random_background(rng, width, height).astype(np.float32)
+    for _ in range(int(rng.integers(40, 161))):
+        col = tuple(float(c) for c in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(width)), int(rng.integers(height))
+        r = int(rng.integers(3, max(4, width // 3)) * rng.uniform(0.2, 1.0)) + 2
+        thick = -1 if rng.random() < 0.6 else int(rng.integers(1, 6))
+        shape = rng.integers(3)
+        if shape == 0:
+            cv2.rectangle(img, (x, y), (x + r, y + int(rng.integers(2, r + 3))), col, thick)
+        elif shape == 1:
+            axes = (r // 2 + 1, int(rng.integers(1, r // 2 + 2)))
+            cv2.ellipse(img, (x, y), axes, float(rng.uniform(0, 180)), 0, 360, col, thick)
+        else:
+            cv2.line(img, (x, y), (int(rng.integers(width)), int(rng.integers(height))), col,
+                     int(rng.integers(1, 10)))
+    for _ in range(int(rng.integers(1, 5))):  # patches of texture
+        pw, ph = int(rng.integers(width // 8, width // 2)), int(rng.integers(height // 8, height // 2))
+        x, y = int(rng.integers(0, width - pw)), int(rng.integers(0, height - ph))
+        img[y:y + ph, x:x + pw] = random_background(rng, pw, ph)
+    k = int(rng.integers(0, 3)) * 2 + 1
+    if k > 1:
+        img = cv2.GaussianBlur(img, (k, k), 0)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@functools.cache
+def _distractor_objects() -> list[ObjectModel]:
+    """The clutter objects: kipode's procedural ones (built once per process)."""
+    return default_objects()
+
+
+#: The backgrounds :func:`write_dataset` can draw.
+BACKGROUNDS = {"simple": random_background, "clutter": clutter_background}
+
+
 def _random_occluder(rng: np.random.Generator) -> trimesh.Trimesh:
     size = rng.uniform(0.02, 0.07)
     kind = rng.integers(3)
@@ -177,7 +221,8 @@ def write_models(root, objects: list[ObjectModel]) -> Path:
     return models
 
 
-def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px):
+def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px, distance=None,
+                  distractors=(0, 0)):
     n_obj = len(objects)
     lo, hi = objects_per_image
     k = int(rng.integers(lo, min(hi, n_obj) + 1))
@@ -188,7 +233,8 @@ def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, 
         o = objects[j]
         radius = o.models_info["diameter"] / 2000.0
         for _ in range(20):  # keep objects from interpenetrating
-            z = f * 2 * radius / rng.uniform(*size_px)
+            # by apparent size, or (distance given) at a distance like the target data's, metres
+            z = f * 2 * radius / rng.uniform(*size_px) if distance is None else rng.uniform(*distance)
             u = rng.uniform(0.1, 0.9) * width
             v = rng.uniform(0.1, 0.9) * height
             t = np.linalg.inv(K) @ np.array([u, v, 1.0]) * z
@@ -209,13 +255,22 @@ def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, 
         t[:2] *= z / t_target[2]
         t[2] = z
         occ.append((mesh, random_rotation(rng), t))
+    if distractors[1] > 0:  # only then: the draws of datasets without distractors stay as they were
+        zs = [t[2] for _, _, t in poses]
+        for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
+            clutter = _distractor_objects()[int(rng.integers(len(OBJECT_NAMES)))]
+            z = rng.uniform(min(zs) * 0.8, max(zs) * 1.6)  # around and behind the annotated objects
+            uv = np.array([rng.uniform(-0.1, 1.1) * width, rng.uniform(-0.1, 1.1) * height, 1.0])
+            occ.append((clutter.mesh, random_rotation(rng), np.linalg.inv(K) @ uv * z))
     return poses, occ
 
 
-def _make_image(g: int, seed: int, objects, K, width, height, objects_per_image, occluders, size_px):
+def _make_image(g: int, seed: int, objects, K, width, height, objects_per_image, occluders, size_px,
+                distance=None, background="simple", distractors=(0, 0)):
     rng = np.random.default_rng([seed, g])
-    poses, occ = _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px)
-    background = random_background(rng, width, height)
+    poses, occ = _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px,
+                               distance, distractors)
+    background = BACKGROUNDS[background](rng, width, height)
     meshes = [objects[j].mesh for j, _, _ in poses] + [m for m, _, _ in occ]
     Rs = [R for _, R, _ in poses] + [R for _, R, _ in occ]
     ts = [t for _, _, t in poses] + [t for _, _, t in occ]
@@ -237,6 +292,9 @@ class _ImageJob(NamedTuple):
     seed: int
     image_format: str
     write_depth: bool
+    distance: tuple[float, float] | None = None
+    background: str = "simple"
+    distractors: tuple[int, int] = (0, 0)
 
 
 def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[int, list, list]:
@@ -247,7 +305,7 @@ def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[i
     """
     K = job.K
     poses, out = _make_image(g, job.seed, job.objects, K, job.width, job.height, job.objects_per_image,
-                             job.occluders, job.size_px)
+                             job.occluders, job.size_px, job.distance, job.background, job.distractors)
     gt, gt_info = [], []
     for gt_idx, (j, R, t) in enumerate(poses):
         o = job.objects[j]
@@ -312,13 +370,21 @@ def _image_writer(job: _ImageJob, workers: int):
 
 
 def _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px, image_format,
-              images_per_scene, write_depth):
-    return {"split": split, "seed": int(seed), "width": int(width), "height": int(height),
-            "cam_K": [float(x) for x in np.asarray(K).reshape(-1)],
-            "objects": {str(o.obj_id): o.name for o in objects},
-            "objects_per_image": list(objects_per_image), "occluders": list(occluders),
-            "size_px": [float(s) for s in size_px], "image_format": image_format,
-            "images_per_scene": int(images_per_scene), "write_depth": bool(write_depth)}
+              images_per_scene, write_depth, distance=None, background="simple", distractors=(0, 0)):
+    out = {"split": split, "seed": int(seed), "width": int(width), "height": int(height),
+           "cam_K": [float(x) for x in np.asarray(K).reshape(-1)],
+           "objects": {str(o.obj_id): o.name for o in objects},
+           "objects_per_image": list(objects_per_image), "occluders": list(occluders),
+           "size_px": [float(s) for s in size_px], "image_format": image_format,
+           "images_per_scene": int(images_per_scene), "write_depth": bool(write_depth)}
+    # Only when used: the settings (and so the resumability) of earlier datasets stay as they were.
+    if distance is not None:
+        out["distance"] = [float(d) for d in distance]
+    if background != "simple":
+        out["background"] = background
+    if distractors[1] > 0:
+        out["distractors"] = [int(d) for d in distractors]
+    return out
 
 
 def _dir_bytes(path: Path) -> int:
@@ -328,7 +394,9 @@ def _dir_bytes(path: Path) -> int:
 def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str = "train",
                   n_images: int = 1000, seed: int = 0, width: int = 640, height: int = 480, K=None,
                   objects_per_image: tuple[int, int] = (1, 3), occluders: tuple[int, int] = (0, 2),
-                  size_px: tuple[float, float] = (100.0, 250.0), image_format: str = "jpg",
+                  size_px: tuple[float, float] = (100.0, 250.0), distance: tuple[float, float] | None = None,
+                  background: str = "simple", distractors: tuple[int, int] = (0, 0),
+                  image_format: str = "jpg",
                   images_per_scene: int = 1000, write_depth: bool = False, flush_every: int = 50,
                   progress: bool = True, workers: int = 1) -> dict:
     """Render a synthetic BOP dataset (resumable, reproducible from ``seed``).
@@ -345,6 +413,12 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         objects_per_image: inclusive range of annotated objects per image (each at most once).
         occluders: inclusive range of unannotated occluders per image.
         size_px: range of the objects' apparent size (diameter in pixels) they are placed at.
+        distance: instead of ``size_px``, place the objects at depths uniform in this range, metres
+            (LM-O's objects lie 0.35 to 1.5 m from the camera).
+        background: ``"simple"`` (:func:`random_background`) or ``"clutter"``
+            (:func:`clutter_background`, busier, closer to real scenes).
+        distractors: inclusive range of unannotated clutter objects per image (kipode's procedural
+            objects, around and behind the annotated ones).
         image_format: ``"jpg"`` (quality 95, small) or ``"png"`` (lossless).
         images_per_scene: images per scene folder (BOP's scenes hold up to 1000).
         write_depth: also write ``depth/`` (uint16 png, :data:`DEPTH_SCALE` mm per unit).
@@ -380,6 +454,12 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         raise ValueError(f"occluders: need 0 <= low <= high, got {occluders!r}")
     if not 0 < size_px[0] <= size_px[1]:
         raise ValueError(f"size_px: need 0 < low <= high, got {size_px!r}")
+    if distance is not None and not (len(distance) == 2 and 0 < distance[0] <= distance[1]):
+        raise ValueError(f"distance: need 0 < near <= far (metres), got {distance!r}")
+    if background not in BACKGROUNDS:
+        raise ValueError(f"background: must be one of {sorted(BACKGROUNDS)}, got {background!r}")
+    if not 0 <= distractors[0] <= distractors[1]:
+        raise ValueError(f"distractors: need 0 <= low <= high, got {distractors!r}")
     if images_per_scene < 1:
         raise ValueError(f"images_per_scene: must be positive, got {images_per_scene!r}")
     if not is_positive_int(workers):
@@ -389,7 +469,7 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         raise ValueError(f"K: must be a (3, 3) pinhole matrix with last row (0, 0, 1), got {K.tolist()}")
 
     settings = _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px,
-                         image_format, images_per_scene, write_depth)
+                         image_format, images_per_scene, write_depth, distance, background, distractors)
     settings_path = root / split / _SETTINGS_FILE
     if settings_path.exists():
         old = read_json(settings_path)
@@ -408,7 +488,8 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
     bar = tqdm(total=int(n_images), desc=f"{root.name}/{split}", disable=not progress, unit="img")
     n_scenes = (int(n_images) + images_per_scene - 1) // images_per_scene
     job = _ImageJob(objects, K, width, height, objects_per_image, occluders, size_px, seed, image_format,
-                    write_depth)
+                    write_depth, None if distance is None else (float(distance[0]), float(distance[1])),
+                    background, (int(distractors[0]), int(distractors[1])))
     with _image_writer(job, workers) as write_images:
         for scene_id in range(n_scenes):
             scene = root / split / f"{scene_id:06d}"
