@@ -43,6 +43,7 @@ __all__ = [
     "plot_recursion_sweep",
     "plot_history",
     "figure_to_png",
+    "plot_annotations",
 ]
 
 DPI = 80
@@ -192,6 +193,66 @@ def plot_heatmaps(
         ax.set_yticks([])
     # Fixed margins (room for the titles); tight_layout would cost a draw on every call.
     fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.86, wspace=0.04)
+    return fig
+
+
+def plot_annotations(
+    image,
+    records: Sequence,
+    keypoints: Mapping[int, torch.Tensor] | None = None,
+    names: Mapping[int, str] | None = None,
+    *,
+    ax=None,
+    dpi: int = DPI,
+) -> Figure:
+    """A full image with its annotated instances: whole and visible boxes, projected keypoints, names.
+
+    Args:
+        image: the image, ``(H, W, 3)`` uint8 or float in ``[0, 1]`` (``BopRecord.rgb``).
+        records: the instances to draw, each with ``obj_id``, ``R`` (3, 3), ``t`` (3,) metres,
+            ``K`` (3, 3), ``bbox_obj`` and ``bbox_visib`` (``[x, y, w, h]`` pixels) and
+            ``visib_fract`` (``kipode.data.bop.BopRecord``).
+        keypoints: obj_id -> ``(N, 3)`` object-frame keypoints, metres, projected at the true pose
+            as dots; optional.
+        names: obj_id -> name for the labels (default ``obj_<id>``).
+        ax: axes to draw into (a new figure by default).
+        dpi: resolution of a new figure.
+
+    Returns:
+        The figure.
+    """
+    from matplotlib.patches import Rectangle
+
+    from kipode.camera import project, transform_points
+
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"image: expected shape (H, W, 3), got {tuple(img.shape)}")
+    h, w = img.shape[:2]
+    if ax is None:
+        fig = plt.figure(figsize=(6.4 * w / max(w, h), 6.4 * h / max(w, h)), dpi=dpi)
+        ax = fig.add_axes([0, 0, 1, 1])
+    fig = ax.figure
+    ax.imshow(img if img.dtype == np.uint8 else np.clip(img, 0, 1))
+    colors = plt.get_cmap("tab10")
+    for k, rec in enumerate(records):
+        c = colors(k % 10)
+        x, y, bw, bh = (float(v) for v in rec.bbox_obj)
+        ax.add_patch(Rectangle((x - 0.5, y - 0.5), bw, bh, fill=False, ec=c, lw=1.0, ls="--"))
+        x, y, bw, bh = (float(v) for v in rec.bbox_visib)
+        if bw > 0:
+            ax.add_patch(Rectangle((x - 0.5, y - 0.5), bw, bh, fill=False, ec=c, lw=1.6))
+        label = (names or {}).get(int(rec.obj_id), f"obj_{int(rec.obj_id)}")
+        ax.text(x, y - 3, f"{label} {100 * float(rec.visib_fract):.0f}%", color="white", fontsize=7,
+                bbox={"facecolor": c, "alpha": 0.8, "pad": 1, "lw": 0})
+        if keypoints is not None and int(rec.obj_id) in keypoints:
+            kp = torch.as_tensor(keypoints[int(rec.obj_id)], dtype=torch.float64)
+            uv = project(transform_points(torch.as_tensor(rec.R), torch.as_tensor(rec.t), kp),
+                         torch.as_tensor(rec.K)).numpy()  # (N, 2) image pixels
+            ax.plot(uv[:, 0], uv[:, 1], ".", color=c, ms=3)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_axis_off()
     return fig
 
 

@@ -188,3 +188,23 @@ def test_plot_recursion_sweep_draws_the_bound():
     np.testing.assert_allclose(np.round(bound, 1), [6.1, 8.2, 10.3, 12.4])
     with pytest.raises(ValueError, match="mean_lls"):
         plot_recursion_sweep([2, 3], [1.0])
+
+
+def test_plot_annotations_draws_every_instance():
+    """One whole-object box, one visible box, one label and one keypoint set per instance."""
+    from types import SimpleNamespace
+
+    from kipode.viz import plot_annotations
+
+    K = np.array([[200.0, 0.0, 79.5], [0.0, 200.0, 59.5], [0.0, 0.0, 1.0]])
+    recs = [SimpleNamespace(obj_id=i, R=np.eye(3), t=np.array([0.02 * i, 0.0, 0.5]), K=K,
+                            bbox_obj=[60, 40, 30, 30], bbox_visib=[62, 42, 20, 20], visib_fract=0.4)
+            for i in (1, 2)]
+    kp = {1: torch.zeros(4, 3, dtype=torch.float64), 2: torch.zeros(4, 3, dtype=torch.float64)}
+    fig = plot_annotations(np.zeros((120, 160, 3), np.uint8), recs, kp, {1: "ape"})
+    ax = fig.axes[0]
+    assert len(ax.patches) == 4 and [t.get_text() for t in ax.texts] == ["ape 40%", "obj_2 40%"]
+    assert len(ax.lines) == 2 and ax.lines[0].get_xdata()[0] == pytest.approx(79.5 + 200 * 0.02 / 0.5)
+    with pytest.raises(ValueError, match="image"):
+        plot_annotations(np.zeros((120, 160)), recs)
+    plt.close(fig)
