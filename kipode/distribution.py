@@ -4,8 +4,9 @@ The scheme (the paper's experiments): the rotation grid is the HEALPix grid at `
 (:func:`kipode.so3.healpix_grid`, ``M = 72 * 8**s`` cells of volume ``pi**2 / M``); the
 translation grid is ``T x T`` points ``t_est + (dx, dy, 0)`` in the image plane (11 x 11 over
 10 mm x 10 mm). Every one of the ``M * T**2`` poses gets the unnormalised log-likelihood of
-Eq. 6 (or Eq. 4, or tau; :mod:`kipode.likelihood`); masses are normalised in log space over
-all poses, and the rotation marginal sums a rotation's masses over the translations:
+Eq. 6 (or Eq. 4, a tau, or any callable approximation; :mod:`kipode.likelihood`); masses are
+normalised in log space over all poses, and the rotation marginal sums a rotation's masses over
+the translations:
 
     ``P(R_i) = sum_t P(R_i, t)``,   ``p(R_i) = P(R_i) / V``,   ``V = pi**2 / M``.
 
@@ -43,6 +44,7 @@ __all__ = [
     "RotationDistribution",
     "rotation_distribution",
     "refined_rotation_distribution",
+    "kl_divergence",
 ]
 
 #: The log density of the uniform distribution on SO(3): ``-log(pi**2) = -2.2895``.
@@ -328,7 +330,8 @@ def rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 3,
         recursion: HEALPix recursion of the rotation grid (``72 * 8**s`` rotations).
         translation_steps: translation grid points per image axis (11 in the paper).
         translation_extent: side of the translation grid in metres (0.010 in the paper).
-        approx: ``"coupled"`` (Eq. 6), ``"independent"`` (Eq. 4) or a float tau.
+        approx: ``"coupled"`` (Eq. 6), ``"independent"`` (Eq. 4), a float tau, ``"robust"`` or a
+            callable (:class:`kipode.likelihood.Approximation`; :func:`kipode.likelihood.parse_approx`).
         interpolation: heatmap look-up, ``"bilinear"`` or ``"nearest"``.
         chunk_size, compile: passed to :func:`kipode.likelihood.grid_log_likelihood`.
 
@@ -419,3 +422,32 @@ def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: 
     leaf_ll.append(ll)
     return RotationDistribution._from_cells(torch.cat(leaf_levels), torch.cat(leaf_cells), torch.cat(leaf_ll),
                                             h.dtype)
+
+
+def kl_divergence(p: RotationDistribution, q: RotationDistribution) -> float:
+    """``KL(p || q) = sum_j P_j (log p_j - log q(R_j))`` over the cells of ``p``, in nats.
+
+    With both on the same grid (the usual case: an exact answer and an approximation at one
+    recursion) this is the discrete KL of the two mass vectors (the cells' volumes cancel); with
+    ``q`` on another partition (e.g. coarse-to-fine), ``q`` is read at ``p``'s cells
+    (:meth:`RotationDistribution.log_likelihood`) and the sum is a quadrature of the continuous KL.
+    Cells where ``p`` has no mass count nothing; ``q`` without mass where ``p`` has some gives ``inf``.
+
+    Example:
+        >>> u = RotationDistribution.uniform(1)
+        >>> ld = torch.zeros(576)
+        >>> ld[:72] = 2.0
+        >>> d = RotationDistribution.from_log_density(1, ld)
+        >>> kl_divergence(d, d), round(kl_divergence(d, u), 4), round(kl_divergence(u, d), 4)
+        (0.0, 0.44, 0.337)
+    """
+    if not (isinstance(p, RotationDistribution) and isinstance(q, RotationDistribution)):
+        raise TypeError(f"p, q: expected two RotationDistributions, got {type(p).__name__} and "
+                        f"{type(q).__name__}")
+    same = p.recursion is not None and p.recursion == q.recursion and p.grid.device == q.grid.device
+    log_q = q.log_density if same else q.log_likelihood(p.grid.to(q.grid.dtype))
+    mass = p.mass.to(torch.float64)
+    keep = mass > 0
+    diff = p.log_density.to(torch.float64)[keep] - log_q.to(torch.float64)[keep]
+    kl = float((mass[keep] * diff).sum())
+    return max(0.0, kl) if same else kl  # on one grid KL >= 0: a negative value is float rounding

@@ -14,7 +14,9 @@ What the paper left out, kipode measures beside it:
 
 * calibration -- the fraction of images whose true rotation lies inside the highest-density
   region of mass 0.5 / 0.9 / 0.95 (:mod:`kipode.calibration`), per approximation (coupled
-  Eq. 6, independent Eq. 4, a temperature ``tau`` in between);
+  Eq. 6, independent Eq. 4, a temperature ``tau`` in between, any callable);
+* approximations side by side on the same cached heatmaps, with the KL to an exact answer where
+  one exists (:func:`compare_approximations`, in :mod:`kipode.compare`);
 * a symmetry-aware reading: the mass on the cells of all symmetric equivalents of the truth
   (:func:`symmetric_mass`), beside the mass of the one true cell;
 * the spread (IPDF's expected angular error of the distribution around the truth).
@@ -74,6 +76,7 @@ __all__ = [
     "calibration_by_method",
     "recursion_sweep",
     "evaluate_model",
+    "compare_approximations",
     "DENSE_MAX_RECURSION",
 ]
 
@@ -226,6 +229,16 @@ class ObjectResult:
         """Coverage of the highest-density regions at each level."""
         return coverage(self.credible_masses, levels)
 
+    def add(self, dist, case: EvalCase, generator: torch.Generator | None = None) -> None:
+        """Score one image: append the numbers of ``dist`` (its rotation distribution) at ``case``'s truth."""
+        R = as_tensor(case.R, "R").to(dist.grid.dtype)
+        self.log_likelihoods.append(float(dist.log_likelihood(R)))
+        self.spreads.append(float(dist.spread(R)))
+        self.credible_masses.append(float(randomized_credible_mass(dist, R, generator=generator)))
+        self.true_masses.append(float(symmetric_mass(dist, R, torch.eye(3, dtype=R.dtype)[None])))
+        if _has_symmetry(case.symmetries):
+            self.symmetric_masses.append(float(symmetric_mass(dist, R, case.symmetries)))
+
 
 @dataclass
 class EvaluationResult:
@@ -233,14 +246,14 @@ class EvaluationResult:
 
     Attributes:
         recursion: the HEALPix level of the grid.
-        approx: the approximation (``"coupled"``, ``"independent"`` or tau).
+        approx: the approximation (``"coupled"``, ``"independent"``, a tau or a callable).
         levels: the credible levels of the coverage.
         objects: name -> :class:`ObjectResult`, in the order first seen.
         seconds: wall-clock time of computing the distributions.
     """
 
     recursion: int
-    approx: str | float
+    approx: object
     levels: tuple[float, ...] = DEFAULT_LEVELS
     objects: dict[str, ObjectResult] = field(default_factory=dict)
     seconds: float = 0.0
@@ -322,7 +335,7 @@ def rotation_distribution_for(case: EvalCase, recursion: int, approx="coupled", 
     Args:
         case: the test crop.
         recursion: HEALPix level of the grid.
-        approx: ``"coupled"``, ``"independent"`` or tau.
+        approx: ``"coupled"``, ``"independent"``, tau, ``"robust"`` or a callable.
         dense_max: the highest level computed densely.
         coarse_recursion: the coarse level of the coarse-to-fine path (default ``dense_max``,
             at most ``recursion - 1``).
@@ -373,7 +386,8 @@ def evaluate_cases(
     Args:
         cases: the test crops.
         recursion: HEALPix level of the grid.
-        approx: ``"coupled"`` (Eq. 6), ``"independent"`` (Eq. 4) or tau.
+        approx: ``"coupled"`` (Eq. 6), ``"independent"`` (Eq. 4), tau, ``"robust"`` or a callable
+            (:func:`kipode.likelihood.parse_approx`).
         levels: credible levels of the coverage.
         seed: seed of the tie-breaking draws.
         dense_max: highest level computed densely.
@@ -397,16 +411,21 @@ def evaluate_cases(
     for case in bar:
         dist = rotation_distribution_for(case, recursion, approx, dense_max=dense_max,
                                          true_position=true_position, translation_steps=translation_steps)
-        R = as_tensor(case.R, "R").to(dist.grid.dtype)
-        o = result.objects.setdefault(case.name, ObjectResult(case.name))
-        o.log_likelihoods.append(float(dist.log_likelihood(R)))
-        o.spreads.append(float(dist.spread(R)))
-        o.credible_masses.append(float(randomized_credible_mass(dist, R, generator=gen)))
-        o.true_masses.append(float(symmetric_mass(dist, R, torch.eye(3, dtype=R.dtype)[None])))
-        if _has_symmetry(case.symmetries):
-            o.symmetric_masses.append(float(symmetric_mass(dist, R, case.symmetries)))
+        result.objects.setdefault(case.name, ObjectResult(case.name)).add(dist, case, gen)
     result.seconds = time.perf_counter() - start
     return result
+
+
+def compare_approximations(cases: Sequence[EvalCase], approximations: Sequence = ("coupled", "independent"),
+                           **kwargs):
+    """Approximations side by side on the same cases (:func:`kipode.compare.compare_approximations`).
+
+    Each approximation re-scores the cases' cached heatmaps; with ``exact=`` the KL to the exact
+    answer, with ``"calibrated"`` a tau fitted on ``calibration_cases``. Keywords as there.
+    """
+    from kipode.compare import compare_approximations as compare  # kipode.compare imports this module
+
+    return compare(cases, approximations, **kwargs)
 
 
 def calibration_by_method(
@@ -424,7 +443,7 @@ def calibration_by_method(
     Args:
         cases: the test crops.
         methods: approximations: ``"coupled"``, ``"independent"``, taus (1 = independent,
-            N = coupled).
+            N = coupled), callables.
         recursion: HEALPix level.
         levels: credible levels.
         seed: seed of the tie-breaking draws (the same for each method).

@@ -396,7 +396,8 @@ def test_render_models_writes_a_dataset_of_those_objects(tmp_path, capsys):
 
     models = write_models(tmp_path / "theirs", [make_object("clamp"), make_object("mug")])
     camera = tmp_path / "camera.json"
-    camera.write_text(json.dumps({"fx": 266.7, "fy": 266.9, "cx": 79.5, "cy": 59.5, "width": 160, "height": 120}))
+    intrinsics = {"fx": 266.7, "fy": 266.9, "cx": 79.5, "cy": 59.5, "width": 160, "height": 120}
+    camera.write_text(json.dumps(intrinsics))
     out = tmp_path / "synth"
     rc = main(["render", "--models", str(models), "--objects", "clamp", "5", "--camera", str(camera),
                "--distance", "400", "600", "--background", "clutter", "--distractors", "0", "1",

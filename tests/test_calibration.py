@@ -317,3 +317,74 @@ def test_tempering_never_lowers_coverage():
         previous = c
     cov_c, cov_i = coverage(previous), coverage(c_ind)
     assert all(cov_c[a] >= cov_i[a] for a in cov_c) and cov_c[0.9] > cov_i[0.9]
+
+
+# ----------------------------------------------------------------------------- the calibrated tau
+
+
+def _pose_uncertain_cases(n_per_object: int, seed: int, deg: float = 10.0, r: int = 48):
+    """Cases of kipode's procedural objects at random rotations, with the pose-uncertain oracle's heatmaps
+    (no rendering: the oracle needs only keypoints, the crop's K and the true pose)."""
+    from kipode.cases import EvalCase
+    from kipode.keypoints import default_keypoints
+    from kipode.objects import procedural_names
+    from kipode.oracle import pose_uncertain_oracle
+
+    g, names, cases = GEN(seed), procedural_names(), []
+    for oid, kp in default_keypoints().items():
+        kp = kp.double()
+        z = 0.6
+        f = 0.4 * r * z / float(kp.norm(dim=-1).max())  # the object spans 80 % of the crop
+        K = torch.tensor([[f, 0, (r - 1) / 2], [0, f, (r - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
+        t = torch.tensor([0.0, 0.0, z], dtype=torch.float64)
+        for R in random_rotations(n_per_object, generator=g, dtype=torch.float64):
+            cases.append(EvalCase(names[oid], torch.zeros(16, r, r), kp, K, t, R, t))
+    return pose_uncertain_oracle(cases, deg, samples=20000, seed=seed)
+
+
+def test_default_taus_run_from_independent_to_coupled():
+    from kipode.calibration import default_taus
+
+    taus = default_taus(16)
+    assert taus[0] == 1.0 and taus[-1] == pytest.approx(16.0) and len(taus) == 13
+    assert all(b > a for a, b in zip(taus, taus[1:]))
+    assert default_taus(8, per_octave=1) == pytest.approx((1.0, 2.0, 4.0, 8.0))
+    with pytest.raises(ValueError, match="n_keypoints"):
+        default_taus(1)
+
+
+def test_fit_tau_on_the_pose_uncertain_oracle_lies_between_independent_and_coupled():
+    """For a Gaussian rotation law the product of the 16 marginals is about 2N/3 times too confident:
+    both fitted taus lie strictly between 1 (Eq. 4) and N = 16 (Eq. 6)."""
+    from kipode.calibration import TauFit, fit_tau
+
+    cases, _ = _pose_uncertain_cases(2, seed=40)
+    fit = fit_tau(cases, recursion=2, translation_steps=1)
+    assert isinstance(fit, TauFit) and fit.n_cases == 10 and len(fit.taus) == len(fit.mean_ll) == 13
+    assert 1.0 < fit.tau_mean_ll < 16.0 and 1.0 < fit.tau_coverage < 16.0
+    assert fit.tau_coverage in fit.taus
+    best = fit.taus[max(range(13), key=lambda i: fit.mean_ll[i])]
+    k = fit.taus.index(best)
+    assert fit.taus[k - 1] < fit.tau_mean_ll < fit.taus[k + 1]  # refined between the best's neighbours
+    # the independent product is overconfident: its coverage is the lowest, the coupled one's the highest
+    assert fit.coverage[0][0.9] <= fit.coverage[-1][0.9] and fit.mean_ll[0] < max(fit.mean_ll)
+    js = fit.to_json()
+    assert set(js) == {"tau_mean_ll", "tau_coverage", "n_cases", "taus", "mean_ll", "coverage"}
+    assert set(js["coverage"][0]) == {"0.5", "0.9", "0.95"}
+    assert "meanLL-optimal tau" in fit.table() and "<- coverage" in fit.table()
+    # a grid of our own, in any order
+    own = fit_tau(cases, taus=[8, 2, 4], recursion=2, translation_steps=1)
+    assert own.taus == (2.0, 4.0, 8.0) and 2.0 <= own.tau_mean_ll <= 8.0
+
+
+def test_fit_tau_rejects_bad_input():
+    from kipode.calibration import fit_tau
+
+    cases, _ = _pose_uncertain_cases(1, seed=41)
+    with pytest.raises(ValueError, match="cases: empty"):
+        fit_tau([])
+    for bad in ([0.0], [-1.0, 2.0], ["x"], []):
+        with pytest.raises(ValueError, match="taus"):
+            fit_tau(cases[:1], taus=bad, recursion=0, translation_steps=1)
+    with pytest.raises(ValueError, match="levels"):
+        fit_tau(cases[:1], levels=(1.5,), recursion=0, translation_steps=1)

@@ -264,3 +264,58 @@ def test_refined_rejects_bad_levels():
         refined_rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, coarse_recursion=1, keep=0)
     with pytest.raises(ValueError, match="recursion"):
         rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=-1)
+
+
+# --------------------------------------------------------------------------- callable approximations, KL
+
+
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize(("builtin", "by_hand"), [("coupled", lambda p: p.mean(-1)),
+                                                   ("independent", lambda p: p.sum(-1)),
+                                                   (8.0, lambda p: p.sum(-1) / 8.0)],
+                         ids=["coupled", "independent", "tau8"])
+def test_a_callable_equal_to_a_builtin_gives_its_distribution(dtype, builtin, by_hand):
+    h, kp, R0 = _scene(30, sigma=2.0)
+    h = h.to(dtype)
+    kw = dict(translation_steps=3, translation_extent=0.004)
+    want = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, approx=builtin, **kw)
+    got = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, approx=by_hand, **kw)
+    assert got.log_density.dtype == dtype
+    torch.testing.assert_close(got.log_density, want.log_density, atol=1e-5, rtol=0)
+    fine = dict(recursion=3, coarse_recursion=1, keep=30, **kw)
+    want = refined_rotation_distribution(h, kp, K_CROP, T_OBJ, approx=builtin, **fine)
+    got = refined_rotation_distribution(h, kp, K_CROP, T_OBJ, approx=by_hand, **fine)
+    assert torch.equal(got.cells, want.cells)
+    torch.testing.assert_close(got.log_density, want.log_density, atol=1e-5, rtol=0)
+
+
+def test_the_robust_distribution_is_normalised_and_wider_than_the_coupled():
+    h, kp, R0 = _scene(31, sigma=1.5)
+    coupled = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, **SMALL)
+    robust = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=2, approx="robust", **SMALL)
+    assert float(robust.mass.sum()) == pytest.approx(1.0, abs=1e-9)
+    # the outlier floor keeps mass far from the mode: a wider spread, a lower peak
+    assert float(robust.spread(R0)) > float(coupled.spread(R0))
+    assert float(robust.log_density.max()) < float(coupled.log_density.max())
+
+
+def test_kl_divergence():
+    from kipode.distribution import kl_divergence
+
+    h, kp, R0 = _scene(32, sigma=2.0)
+    p = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=1, **SMALL)
+    q = rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=1, approx="independent", **SMALL)
+    u = RotationDistribution.uniform(1, dtype=torch.float64)
+    assert kl_divergence(p, p) == 0.0 and kl_divergence(p, q) > 0 and kl_divergence(q, p) > 0
+    # against the uniform distribution: log M - entropy
+    entropy = -float((p.mass * p.mass.log()).sum())
+    assert kl_divergence(p, u) == pytest.approx(math.log(576) - entropy, abs=1e-9)
+    # another partition is read at p's cells: the dense grid refined everywhere is the dense grid
+    full = refined_rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=1, coarse_recursion=0, keep=10**6,
+                                         **SMALL)
+    assert kl_divergence(p, full) == pytest.approx(0.0, abs=1e-9)
+    zero = torch.full((576,), -math.inf, dtype=torch.float64)
+    zero[0] = 0.0
+    assert kl_divergence(p, RotationDistribution.from_log_density(1, zero)) == math.inf
+    with pytest.raises(TypeError, match="p, q"):
+        kl_divergence(p, p.log_density)

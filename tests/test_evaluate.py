@@ -203,8 +203,10 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "box" in printed and "clamp" in printed and "upper bound" in printed
     js = json.loads(out.read_text())
-    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
+    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects", "approximations"}
     assert list(js["objects"]) == ["box", "clamp"] and all(o["n"] == 2 for o in js["objects"].values())
+    assert list(js["approximations"]) == ["coupled"]
+    assert js["approximations"]["coupled"]["mean_ll"] == js["mean_ll"]
     # an oracle network beats the uniform distribution
     assert js["mean_ll"] > uniform_ll()
     # the same protocol through the Python API, on the crop dataset the command builds
@@ -233,3 +235,82 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
     assert main(["evaluate", "--oracle", "2", "--dataset", str(tmp_path / "missing"), "--no-progress"]) == 2
     assert "missing" in capsys.readouterr().err
     assert main(["evaluate", "--oracle", "2", "--dataset", str(root), "--approx", "mixed"]) == 2
+
+
+def _tiny_bop(root, n_images=4):
+    from kipode.data.synthetic import write_dataset
+    from kipode.objects import make_object
+
+    write_dataset(root, [make_object("box"), make_object("clamp")], split="test", n_images=n_images,
+                  width=160, height=120, K=[[266.7, 0, 79.5], [0, 266.9, 59.5], [0, 0, 1]],
+                  size_px=(50.0, 70.0), objects_per_image=(2, 2), progress=False, seed=3)
+    return root
+
+
+def test_cli_evaluate_compares_approximations_against_the_exact_answer(tmp_path, capsys):
+    from kipode.cli import main
+
+    root = _tiny_bop(tmp_path / "bop")
+    out = tmp_path / "out.json"
+    base = ["evaluate", "--dataset", str(root), "--images-per-object", "1", "--recursion", "1", "--seed", "1",
+            "--translation-steps", "3", "--no-progress"]
+    rc = main(base + ["--oracle-pose-noise", "10", "--approx", "coupled", "independent", "8", "calibrated",
+                      "robust", "--json", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "pose-uncertain oracle heatmaps (10 degrees" in printed and "side by side" in printed
+    assert "calibration crops: 2" in printed and "disjoint from the 2 test crops" in printed
+    js = json.loads(out.read_text())
+    # the first approximation's fields as before, then every approximation by name
+    assert {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"} <= set(js)
+    names = ["coupled", "independent", "tau=8", "calibrated", "robust"]
+    assert list(js["approximations"]) == names
+    fields = {"mean_ll", "coverage", "spread_deg", "kl_to_exact", "tau", "objects"}
+    for v in js["approximations"].values():
+        assert set(v) == fields and set(v["coverage"]) == {"0.5", "0.9", "0.95"}
+        assert v["kl_to_exact"] is not None and v["kl_to_exact"] >= 0  # the exact answer is the reference
+        assert list(v["objects"]) == ["box", "clamp"]
+        assert all(set(o) == fields - {"objects"} for o in v["objects"].values())
+    assert js["approximations"]["coupled"]["mean_ll"] == js["mean_ll"]
+    taus = {name: v["tau"] for name, v in js["approximations"].items()}
+    assert taus["coupled"] is None and taus["robust"] is None and taus["tau=8"] == 8.0
+    assert 1.0 <= taus["calibrated"] <= 16.0 and taus["calibrated"] == js["calibration"]["tau_mean_ll"]
+    assert js["calibration"]["validation_crops"] == 2 and js["exact"]["mean_ll"] > uniform_ll()
+    # without an exact answer: no KL, the same keys
+    rc = main(base + ["--oracle", "2", "--approx", "independent", "robust", "--json", str(out)])
+    assert rc == 0
+    js = json.loads(out.read_text())
+    assert list(js["approximations"]) == ["independent", "robust"] and "exact" not in js
+    assert all(v["kl_to_exact"] is None for v in js["approximations"].values())
+    assert js["approximations"]["independent"]["mean_ll"] == js["mean_ll"]
+    # bad combinations get one clear line
+    capsys.readouterr()
+    for bad, message in [(["--approx", "coupled", "coupled"], "'coupled' is given twice"),
+                         (["--approx", "calibrated", "--images-per-object", "5"], "no instances beyond"),
+                         (["--approx", "coupled", "--calibration-images", "2"], "only with --approx calib"),
+                         (["--oracle-pose-noise", "0"], "--oracle-pose-noise"),
+                         (["--oracle-pose-noise", "10", "--checkpoint", "x.pt"], "give one of them"),
+                         (["--approx", "tau=0"], "approx")]:
+        oracle = [] if "--oracle-pose-noise" in bad else ["--oracle", "2"]
+        assert main(base + oracle + bad) == 2, bad
+        assert message in capsys.readouterr().err, bad
+
+
+def test_the_protocol_takes_callable_approximations():
+    from kipode.evaluate import calibration_by_method, recursion_sweep
+
+    def by_hand(log_p):  # Eq. 6 written out
+        return log_p.mean(-1)
+
+    cases = _oracle_cases(1)
+    kw = dict(recursion=1, translation_steps=3, progress=False)
+    mine, coupled = evaluate_cases(cases, approx=by_hand, **kw), evaluate_cases(cases, **kw)
+    for name, o in mine.to_json()["objects"].items():
+        assert o["mean_ll"] == pytest.approx(coupled.to_json()["objects"][name]["mean_ll"], abs=1e-5)
+    assert "approx by_hand" in mine.table()
+    cov = calibration_by_method(cases, ("coupled", by_hand, "robust"), **kw)
+    assert list(cov) == ["coupled", "by_hand", "robust"]
+    sweep = recursion_sweep(cases, (0, 1), approx=by_hand, dense_max=1, translation_steps=3, progress=False)
+    assert len(sweep.mean_ll) == 2
+    with pytest.raises(ValueError, match="approx: 'calibrated' is a tau fitted"):
+        evaluate_cases(cases, approx="calibrated", **kw)

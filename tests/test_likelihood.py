@@ -333,3 +333,179 @@ def test_one_parser_of_approximations():
             parse_approx(bad)
         with pytest.raises(ValueError, match="approx"):
             approx_tau(bad, 16)
+
+
+# ----------------------------------------------------------------------------- callable approximations
+
+
+def coupled_by_hand(log_p):
+    return log_p.mean(-1)
+
+
+def independent_by_hand(log_p):
+    return log_p.sum(-1)
+
+
+def tau4_by_hand(log_p):
+    return log_p.sum(-1) / 4.0
+
+
+BY_HAND = [("coupled", coupled_by_hand), ("independent", independent_by_hand), (4.0, tau4_by_hand)]
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize(("builtin", "by_hand"), BY_HAND, ids=["coupled", "independent", "tau4"])
+def test_a_callable_equal_to_a_builtin_gives_its_pose_log_likelihood(batch, dtype, builtin, by_hand):
+    h = smooth_random_log_heatmaps(16, dtype=dtype)
+    kp = object_keypoints().to(dtype)
+    n = math.prod(batch)
+    R, t = random_poses(max(n, 1), seed=20, dtype=dtype)
+    R, t = R[:n].reshape(*batch, 3, 3), t[:n].reshape(*batch, 3)
+    want = pose_log_likelihood(h, kp, R, t, K_CROP.to(dtype), approx=builtin)
+    got = pose_log_likelihood(h, kp, R, t, K_CROP.to(dtype), approx=by_hand)
+    assert got.shape == batch and got.dtype == dtype
+    torch.testing.assert_close(got, want)
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize(("builtin", "by_hand"), BY_HAND, ids=["coupled", "independent", "tau4"])
+def test_a_callable_equal_to_a_builtin_gives_its_grid_log_likelihood(batch, dtype, builtin, by_hand):
+    h = smooth_random_log_heatmaps(16, dtype=dtype)
+    kp = object_keypoints().to(dtype)
+    n = math.prod(batch)
+    R = so3.random_rotations(max(n, 1), generator=GEN(21), dtype=dtype)[:n].reshape(*batch, 3, 3)
+    t_est = T_OBJ + torch.tensor([0.002, -0.001, 0.1], dtype=torch.float64)  # some keypoints leave the crop
+    kw = dict(translation_steps=5, translation_extent=0.004, chunk_size=2)
+    want = grid_log_likelihood(h, kp, R, t_est, K_CROP, approx=builtin, **kw)
+    got = grid_log_likelihood(h, kp, R, t_est, K_CROP, approx=by_hand, **kw)
+    assert got.shape == batch and got.dtype == want.dtype
+    torch.testing.assert_close(got, want, atol=1e-5 if dtype == torch.float32 else 1e-12, rtol=0)
+
+
+def test_a_callable_on_the_grid_equals_every_pose_evaluated_and_the_skew_path():
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    R = so3.random_rotations(50, generator=GEN(22), dtype=torch.float64)
+    rb = lk.robust(0.2)
+    fast = grid_log_likelihood(h, kp, R, T_OBJ, K_CROP, 3, 0.002, approx=rb, chunk_size=7)
+    naive = torch.logsumexp(pose_log_likelihood(h, kp, R[:, None], translation_grid(T_OBJ, 3, 0.002), K_CROP,
+                                                approx=rb), -1)
+    torch.testing.assert_close(fast, naive, atol=1e-9, rtol=0)
+    K = K_CROP.clone()
+    K[0, 1] = 2.0  # skew: the every-pose path, which binds the crop side too
+    skew = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, approx=rb)
+    want = torch.logsumexp(pose_log_likelihood(h, kp, R[:, None], translation_grid(T_OBJ, 3, 0.002), K,
+                                               approx=rb), -1)
+    torch.testing.assert_close(skew, want)
+
+
+def test_the_compiled_path_runs_a_callable_like_the_builtin(recwarn):
+    """A traceable callable is compiled with the gathers; an untraceable one warns and runs eagerly."""
+    h = smooth_random_log_heatmaps(4, r=16)
+    kp = object_keypoints(4)
+    K = torch.tensor([[60.0, 0, 7.5], [0, 60.0, 7.5], [0, 0, 1]], dtype=torch.float64)
+    R = so3.random_rotations(37, generator=GEN(23), dtype=torch.float64)
+    want = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, compile=False)
+    kw = dict(compile=True, chunk_size=16)
+    got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, approx=coupled_by_hand, **kw)
+    torch.testing.assert_close(got, want, atol=1e-9, rtol=0)
+
+    def untraceable(log_p):
+        if bool(log_p.max() > 0):  # a branch on a value: torch.compile (fullgraph) cannot trace it
+            raise AssertionError("log-probabilities are <= 0")
+        return log_p.mean(-1)
+
+    with pytest.warns(RuntimeWarning, match="untraceable"):
+        got = grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, approx=untraceable, **kw)
+    torch.testing.assert_close(got, want, atol=1e-9, rtol=0)
+    # the next call knows: eager at once, no second warning
+    grid_log_likelihood(h, kp, R, T_OBJ, K, 3, 0.002, approx=untraceable, **kw)
+    assert not [w for w in recwarn.list if "untraceable" in str(w.message)][1:]
+
+
+def test_robust_formula_and_its_bound():
+    log_p = torch.tensor([[-3.0, -4.0, -5.0, -200.0]], dtype=torch.float64)
+    rb = lk.robust(0.1, r=32)
+    want = torch.log(0.9 * log_p.exp() + 0.1 / 32**2).mean(-1)
+    torch.testing.assert_close(rb(log_p), want)
+    # one keypoint far off costs at most -log(eps / r^2) / N beyond the others
+    assert float(rb(log_p)) >= float(rb(log_p[:, :3]) * 3 / 4) + math.log(0.1 / 32**2) / 4 - 1e-12
+    torch.testing.assert_close(lk.robust(0.1, r=32, tau=2)(log_p), want * 4 / 2)
+    # the engine binds the crop side: robust() on r x r heatmaps is robust(r=r)
+    h = smooth_random_log_heatmaps(16)
+    R, t = random_poses(10, seed=24)
+    torch.testing.assert_close(pose_log_likelihood(h, object_keypoints(), R, t, K_CROP, approx="robust"),
+                               pose_log_likelihood(h, object_keypoints(), R, t, K_CROP,
+                                                   approx=lk.robust(r=R_CROP)))
+    assert lk.robust().for_crop(64) == lk.robust(r=64) and lk.robust(r=8).for_crop(64).r == 8
+    with pytest.raises(ValueError, match="approx: robust needs the crop side"):
+        lk.robust()(log_p)
+    for bad in (dict(eps=0.0), dict(eps=1.0), dict(eps=True), dict(r=1), dict(tau=0.0), dict(tau="x")):
+        with pytest.raises(ValueError, match="approx"):
+            lk.robust(**bad)
+
+
+def test_robust_keeps_a_pose_that_one_wrong_keypoint_would_veto():
+    kp = object_keypoints()
+    R0 = so3.random_rotations(1, generator=GEN(25), dtype=torch.float64)[0]
+    clean = pose_log_heatmaps(R0, kp, sigma=1.0)
+    h = clean.clone()
+    h[0] = torch.roll(h[0], shifts=(20, 20), dims=(0, 1))  # keypoint 0 confidently wrong
+    near = R0 @ so3.rotvec_to_rotmat(0.3 * torch.randn(200, 3, generator=GEN(26), dtype=torch.float64))
+    R = torch.cat([R0[None], near])
+    robust = pose_log_likelihood(h, kp, R, T_OBJ, K_CROP, approx="robust")
+    assert int(robust.argmax()) == 0  # the truth still wins
+    # what the wrong keypoint costs the truth: about MIN_LOG_PROB / N under Eq. 6, at most
+    # -log(eps / r^2) / N under the robust one
+    cost = {a: float(pose_log_likelihood(clean, kp, R0, T_OBJ, K_CROP, approx=a)
+                     - pose_log_likelihood(h, kp, R0, T_OBJ, K_CROP, approx=a))
+            for a in ("coupled", "robust")}
+    assert cost["coupled"] > 4.0 and 0 < cost["robust"] <= -math.log(0.1 / R_CROP**2) / 16
+
+
+def test_approximation_labels_and_parsing_of_callables():
+    assert lk.approx_label(coupled_by_hand) == "coupled_by_hand"
+    assert lk.approx_label(lambda p: p.sum(-1)) == "<lambda>"
+
+    class Named:
+        name = "mine"
+
+        def __call__(self, log_p):
+            return log_p.mean(-1)
+
+    named = Named()
+    assert lk.approx_label(named) == "mine" and lk.parse_approx(named) is named
+    assert lk.approx_label("robust") == "robust" and lk.approx_label(lk.robust(0.05)) == "robust(eps=0.05)"
+    assert lk.parse_approx(coupled_by_hand) is coupled_by_hand
+    assert isinstance(lk.parse_approx("Robust"), lk.Robust)
+    with pytest.raises(ValueError, match="approx: the callable 'coupled_by_hand' has no tau"):
+        approx_tau(coupled_by_hand, 16)
+    with pytest.raises(ValueError, match="approx: 'calibrated' is a tau fitted on validation crops"):
+        lk.parse_approx("calibrated")
+    for bad in (object(), Named, [1.0], torch.tensor(2.0)):  # not callable, a class, a list, a tensor
+        with pytest.raises(ValueError, match="approx"):
+            lk.parse_approx(bad)
+
+
+BAD_CALLABLES = [
+    (lambda p: p, r"approx: the callable '<lambda>' mapped a table of shape .* to shape"),
+    (lambda p: p.mean(-1, keepdim=True), "mapped a table"),
+    (lambda p: p.mean(-1) * float("nan"), "returned .* NaN"),
+    (lambda p: p.mean(-1) - float("inf"), "infinite values"),
+    (lambda p: float(p.mean()), "returned float; expected a floating torch tensor"),
+    (lambda p: p.mean(-1).long(), "expected a floating tensor"),
+]
+
+
+@pytest.mark.parametrize(("fn", "message"), BAD_CALLABLES,
+                         ids=["same", "keepdim", "nan", "inf", "float", "long"])
+def test_bad_callables_are_named(fn, message):
+    h = smooth_random_log_heatmaps(16)
+    kp = object_keypoints()
+    R = so3.random_rotations(6, generator=GEN(27), dtype=torch.float64)
+    with pytest.raises(ValueError, match=message):
+        pose_log_likelihood(h, kp, R, T_OBJ, K_CROP, approx=fn)
+    with pytest.raises(ValueError, match=message):
+        grid_log_likelihood(h, kp, R, T_OBJ, K_CROP, 3, 0.002, approx=fn)

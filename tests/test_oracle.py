@@ -124,3 +124,188 @@ def test_symmetry_mixtures_are_rotations_with_the_identity_first():
         torch.testing.assert_close(S[0], torch.eye(3, dtype=S.dtype))
         torch.testing.assert_close(S @ S.transpose(-1, -2), torch.eye(3, dtype=S.dtype).expand_as(S))
     assert mixtures[4].shape[0] == 180 and mixtures[2].shape[0] == 2
+
+
+# ----------------------------------------------------------------------------- the pose-uncertain oracle
+
+from kipode.oracle import (  # noqa: E402
+    TangentGaussian,
+    pose_uncertain_log_heatmaps,
+    pose_uncertain_oracle,
+    pose_uncertainty,
+)
+from kipode.so3 import geodesic_distance, healpix_grid, nearest, random_rotations  # noqa: E402
+
+_K_PU = torch.tensor([[250.0, 0, 31.5], [0, 250.0, 31.5], [0, 0, 1]], dtype=torch.float64)
+_T_PU = torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+
+
+def _keypoints(n=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * 0.1
+
+
+def _centre(seed=1):
+    return random_rotations(1, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)[0]
+
+
+def test_pose_uncertain_heatmaps_are_normalised_and_spread_with_the_law():
+    kp, law = _keypoints(), TangentGaussian(_centre(), 10.0)
+    h = pose_uncertain_log_heatmaps(kp, law, _T_PU, _K_PU, 64, samples=20000,
+                                    generator=torch.Generator().manual_seed(2))
+    assert h.shape == (8, 64, 64) and h.dtype == torch.float64 and bool(torch.isfinite(h).all())
+    torch.testing.assert_close(torch.logsumexp(h.flatten(1), -1), torch.zeros(8, dtype=torch.float64))
+    # each heatmap's mean is the mean projection of the law's draws, its spread theirs (plus the blur)
+    from kipode.camera import project, transform_points
+
+    uv = project(transform_points(law.sample(20000, generator=torch.Generator().manual_seed(3)), _T_PU, kp),
+                 _K_PU)  # (S, N, 2)
+    p = h.exp()
+    px = torch.arange(64, dtype=torch.float64)
+    mean_u = (p.sum(-2) * px).sum(-1)
+    var_u = (p.sum(-2) * px**2).sum(-1) - mean_u**2
+    torch.testing.assert_close(mean_u, uv[..., 0].mean(0), atol=0.1, rtol=0)
+    torch.testing.assert_close(var_u, uv[..., 0].var(0) + 0.5**2 + 1 / 96, atol=0.25, rtol=0.05)
+    # reproducible with a seeded generator
+    again = pose_uncertain_log_heatmaps(kp, law, _T_PU, _K_PU, 64, samples=20000,
+                                        generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(h, again, atol=0, rtol=0)
+
+
+def test_a_narrow_law_gives_the_plain_oracle():
+    kp, C = _keypoints(), _centre()
+    from kipode.camera import project, transform_points
+
+    plain = oracle_log_heatmaps(project(transform_points(C, _T_PU, kp), _K_PU), 64, 1.0)
+    for deg, tol in ((1e-3, 0.02), (1.0, 0.1)):
+        h = pose_uncertain_log_heatmaps(kp, TangentGaussian(C, deg), _T_PU, _K_PU, 64, samples=5000, blur=1.0,
+                                        generator=torch.Generator().manual_seed(4))
+        tv = 0.5 * (h.exp() - plain.exp()).abs().sum((-1, -2))  # total variation per keypoint
+        assert float(tv.max()) < tol, (deg, tv)
+
+
+def test_the_exact_distribution_is_normalised_and_peaks_at_the_centre():
+    grid = healpix_grid(3, dtype=torch.float64)
+    for deg in (10.0, 25.0):
+        law = TangentGaussian(_centre(5), deg)
+        # the density is w.r.t. the measure of volume pi^2: its Riemann sum over the grid is one
+        riemann = float(law.log_density(grid).exp().sum()) * math.pi**2 / len(grid)
+        assert riemann == pytest.approx(1.0, abs=0.01)
+        # the density is largest at the centre and falls with the angle to it
+        others = random_rotations(2000, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+        assert float(law.log_density(law.centre)) > float(law.log_density(others).max())
+        angles = geodesic_distance(law.centre, others)
+        order = torch.argsort(angles)
+        assert bool((law.log_density(others)[order].diff() <= 1e-9).all())
+    on_cell = TangentGaussian(healpix_grid(2, dtype=torch.float64)[321], 10.0)
+    d = on_cell.distribution(2)
+    assert d.recursion == 2 and float(d.mass.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert int(d.log_density.argmax()) == 321
+    assert law.log_density(others.reshape(4, 500, 3, 3)).shape == (4, 500)
+
+
+def test_the_exact_density_matches_the_laws_draws():
+    """The push-forward density (Jacobian and wrap past pi included) against a histogram of draws."""
+    law = TangentGaussian(_centre(7), 50.0)
+    draws = law.sample(60000, generator=torch.Generator().manual_seed(8))
+    hist = torch.bincount(nearest(1, draws), minlength=576).double() / len(draws)
+    d = law.distribution(1)
+    kl = float((hist[hist > 0] * (hist[hist > 0].log() - d.mass[hist > 0].log())).sum())
+    assert kl < 0.03
+    # the draws' mean angle from the centre: E|w| = sigma sqrt(8 / pi) for a narrow law
+    narrow = TangentGaussian(_centre(7), 5.0)
+    angle = geodesic_distance(narrow.centre, narrow.sample(20000, generator=torch.Generator().manual_seed(9)))
+    assert float(angle.mean()) == pytest.approx(math.radians(5.0) * math.sqrt(8 / math.pi), rel=0.02)
+
+
+def test_the_truth_is_a_draw_of_the_law_around_it():
+    g = torch.Generator().manual_seed(10)
+    R = _centre(11)
+    centres = torch.stack([pose_uncertainty(R, 5.0, generator=g).centre for _ in range(2000)])
+    angles = geodesic_distance(centres, R)
+    assert float(angles.mean()) == pytest.approx(math.radians(5.0) * math.sqrt(8 / math.pi), rel=0.05)
+
+
+def test_pose_uncertain_oracle_on_cases():
+    from kipode.cases import EvalCase
+
+    kp = _keypoints(16)
+    cases = [EvalCase(f"o{i}", torch.zeros(16, 48, 48), kp, _K_PU, _T_PU + 0.003, R, _T_PU)
+             for i, R in enumerate(random_rotations(3, generator=torch.Generator().manual_seed(12),
+                                                    dtype=torch.float64))]
+    new, laws = pose_uncertain_oracle(cases, 10.0, samples=2000, seed=3)
+    assert len(new) == len(laws) == 3 and all(isinstance(law, TangentGaussian) for law in laws)
+    for c, n in zip(cases, new):
+        assert n.log_heatmaps.shape == (16, 48, 48) and n.log_heatmaps.dtype == torch.float32
+        torch.testing.assert_close(n.t_est, c.t)  # the true position is known
+        assert n.name == c.name and n.R is c.R and c.log_heatmaps.abs().max() == 0  # the input is left alone
+    # case i's draws depend on (seed, i) only
+    first, _ = pose_uncertain_oracle(cases[:1], 10.0, samples=2000, seed=3)
+    torch.testing.assert_close(first[0].log_heatmaps, new[0].log_heatmaps, atol=0, rtol=0)
+    other, _ = pose_uncertain_oracle(cases[:1], 10.0, samples=2000, seed=4)
+    assert not torch.equal(other[0].log_heatmaps, new[0].log_heatmaps)
+
+
+def test_pose_uncertain_oracle_rejects_bad_input():
+    kp, law = _keypoints(), TangentGaussian(_centre(), 10.0)
+    for deg in (0.0, -1.0, 61.0, float("nan"), True):
+        with pytest.raises(ValueError, match="deg"):
+            TangentGaussian(torch.eye(3), deg)
+        with pytest.raises(ValueError, match="deg"):
+            pose_uncertainty(torch.eye(3), deg)
+    with pytest.raises(ShapeError, match="centre"):
+        TangentGaussian(torch.eye(2), 10.0)
+    with pytest.raises(TypeError, match="law"):
+        pose_uncertain_log_heatmaps(kp, torch.eye(3), _T_PU, _K_PU, 64)
+    with pytest.raises(ValueError, match="samples"):
+        pose_uncertain_log_heatmaps(kp, law, _T_PU, _K_PU, 64, samples=0)
+    with pytest.raises(ValueError, match="blur"):
+        pose_uncertain_log_heatmaps(kp, law, _T_PU, _K_PU, 64, blur=0.0)
+    with pytest.raises(ValueError, match="size"):
+        pose_uncertain_log_heatmaps(kp, law, _T_PU, _K_PU, 1)
+    with pytest.raises(ValueError, match="behind the camera"):
+        pose_uncertain_log_heatmaps(kp, law, torch.tensor([0.0, 0.0, 0.01]), _K_PU, 64, samples=100)
+
+
+def test_centred_cases_keep_every_keypoint_well_inside_the_crop():
+    from kipode.camera import project, transform_points
+    from kipode.keypoints import default_keypoints
+    from kipode.oracle import centred_cases
+
+    kp = default_keypoints()
+    cases = centred_cases(kp, 3, size=48, span=0.8, names={1: "box"}, seed=4)
+    assert len(cases) == 15 and cases[0].name == "box" and cases[-1].name == "obj_5"
+    for c in cases:
+        uv = project(transform_points(c.R, c.t, c.keypoints), c.K)  # (16, 2)
+        radius = float(c.keypoints.norm(dim=-1).max())
+        reach = 0.4 * 48 * float(c.t[2]) / (float(c.t[2]) - radius)  # 40 % of the side, with perspective
+        assert float((uv - 23.5).norm(dim=-1).max()) <= reach + 1e-6 and bool(((uv > 0) & (uv < 47)).all())
+        torch.testing.assert_close(c.log_heatmaps.exp().sum((-1, -2)), torch.ones(16))
+        assert torch.equal(c.t, c.t_est)
+    again = centred_cases(kp, 3, size=48, seed=4)
+    assert all(torch.equal(a.R, b.R) for a, b in zip(cases, again))  # seeded
+    with pytest.raises(ValueError, match="span"):
+        centred_cases(kp, 1, span=1.5)
+
+
+def test_a_margin_keeps_the_marginals_of_a_tight_crop():
+    """A crop cut close to the object truncates the pose-uncertain marginals; a margin of half a crop
+    (the intrinsics shifted to match) keeps every keypoint's mass inside and the truth where it was."""
+    from kipode.camera import project, transform_points
+    from kipode.keypoints import default_keypoints
+    from kipode.oracle import centred_cases, pose_uncertain_oracle
+
+    tight = centred_cases({1: default_keypoints()[1]}, 2, size=32, span=0.95, seed=3)
+    plain, _ = pose_uncertain_oracle(tight, 15.0, samples=4000, seed=0)
+    wide, laws = pose_uncertain_oracle(tight, 15.0, samples=4000, seed=0, margin=16)
+    for p, w, c in zip(plain, wide, tight):
+        assert p.log_heatmaps.shape[-1] == 32 and w.log_heatmaps.shape[-1] == 64
+        torch.testing.assert_close(w.K[:2, 2], c.K[:2, 2] + 16)
+        uv_c = project(transform_points(c.R, c.t, c.keypoints), c.K)
+        uv_w = project(transform_points(w.R, w.t, w.keypoints), w.K)
+        torch.testing.assert_close(uv_w, uv_c + 16)
+        border = torch.zeros(64, 64, dtype=torch.bool)
+        border[:, :16] = border[:, 48:] = border[:16] = border[48:] = True  # outside the original crop
+        assert float(w.log_heatmaps.exp()[:, border].sum(-1).max()) > 1e-3  # mass the tight crop had lost
+    with pytest.raises(ValueError, match="margin"):
+        pose_uncertain_oracle(tight, 10.0, samples=100, margin=-1)

@@ -57,7 +57,8 @@ def test_no_module_imports_another_modules_private_name():
         module = ".".join(("kipode", *path.relative_to(root).with_suffix("").parts)).removesuffix(".__init__")
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("kipode"):
-                private = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                private = [a.name for a in node.names
+                           if a.name.startswith("_") and not a.name.startswith("__")]
                 if private and node.module != module:
                     bad.append(f"{path.relative_to(root)}:{node.lineno} imports {private} from {node.module}")
     assert bad == []

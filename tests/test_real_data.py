@@ -15,7 +15,8 @@ from kipode.keypoints import object_keypoints
 
 LMO = lmo_root()
 pytestmark = pytest.mark.skipif(LMO is None, reason=f"no LM-O dataset here; download {LMO_DOWNLOAD}")
-LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue",
+             12: "holepuncher"}
 
 
 def test_the_reader_loads_every_real_instance_as_a_rotation():

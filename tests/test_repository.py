@@ -26,7 +26,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 MAX_FILE_BYTES = 25_000_000
 MAX_OUTPUT_BYTES = 400_000
-MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_curve.png", "train.log"}
+MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_curve.png", "train.log",
+               "lmo.pt", "lmo_history.json", "lmo_loss_curve.png", "lmo_train.log"}
 NOTEBOOKS = sorted(p for p in (REPO / "notebooks").rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 
 

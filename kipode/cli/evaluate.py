@@ -1,4 +1,12 @@
-"""``python -m kipode evaluate``: the paper's protocol on a model or the oracle (:mod:`kipode.evaluate`)."""
+"""``python -m kipode evaluate``: the paper's protocol on a model or the oracle (:mod:`kipode.evaluate`).
+
+Several approximations (``--approx coupled independent 8 calibrated robust``) re-score the same
+heatmaps side by side (:func:`kipode.evaluate.compare_approximations`); the first one's numbers
+are the command's single-approximation fields. ``calibrated`` fits tau on validation crops: the
+next ``--calibration-images`` instances of each object in the same split, after the test ones.
+``--oracle-pose-noise DEG`` draws the pose-uncertain oracle's heatmaps (:mod:`kipode.oracle`; true
+position known), whose exact rotation distribution is then the reference (KL to it).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +15,7 @@ import json
 import time
 from pathlib import Path
 
-from kipode.likelihood import parse_approx
+from kipode.likelihood import approx_label, parse_approx
 from kipode.so3 import check_recursion
 
 __all__ = ["add_parser", "add_arguments", "run"]
@@ -44,9 +52,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--recursion", type=int, default=3,
                         help="HEALPix recursion of the rotation grid, coarse-to-fine above 3 "
                              "(default: %(default)s)")
-    parser.add_argument("--approx", default="coupled",
-                        help="'coupled' (Eq. 6), 'independent' (Eq. 4) or a number tau "
-                             "(default: %(default)s)")
+    parser.add_argument("--approx", nargs="+", default=["coupled"], metavar="APPROX",
+                        help="one or more approximations, scored side by side on the same heatmaps: "
+                             "'coupled' (Eq. 6), 'independent' (Eq. 4), a number tau, 'robust' (heatmaps "
+                             "mixed with a uniform outlier density) or 'calibrated' (tau fitted on "
+                             "validation crops); the first gives the single-approximation numbers "
+                             "(default: coupled)")
+    parser.add_argument("--oracle-pose-noise", type=float, default=None, metavar="DEG",
+                        help="the pose-uncertain oracle: heatmaps that are the exact keypoint marginals "
+                             "of a Gaussian rotation law of DEG degrees around a centre drawn near the "
+                             "truth, at the true position; its exact distribution is the reference (KL to "
+                             "it). With --oracle, SIGMA_PX is the heatmaps' blur (default 0.5 px)")
+    parser.add_argument("--calibration-images", type=int, default=None, metavar="N",
+                        help="with --approx calibrated: validation instances per object to fit tau on, taken "
+                             "after the test ones in the same split (default: --images-per-object)")
     parser.add_argument("--translation-steps", type=int, default=11,
                         help="translation grid points per image axis over 10 mm (default: %(default)s, "
                              "the paper's 11 x 11)")
@@ -62,30 +81,71 @@ def _crop_dataset(records, keypoints, crop_size: int, seed: int):
                        position_noise=0.010)
 
 
+def _approximations(values) -> list:
+    """The ``--approx`` values, parsed (``calibrated`` kept as its name); a repeated one is an error."""
+    from kipode.compare import CALIBRATED
+
+    out, seen = [], set()
+    for v in values:
+        spec = CALIBRATED if v.strip().lower() == CALIBRATED else parse_approx(v)
+        name = spec if spec == CALIBRATED else approx_label(spec)
+        if name in seen:
+            raise ValueError(f"--approx: {name!r} is given twice")
+        seen.add(name)
+        out.append(spec)
+    return out
+
+
+def _split_per_object(cases, n_test: int):
+    """The first ``n_test`` cases of each object, and the rest (the order within an object kept)."""
+    counts: dict[str, int] = {}
+    test, rest = [], []
+    for c in cases:
+        counts[c.name] = counts.get(c.name, 0) + 1
+        (test if counts[c.name] <= n_test else rest).append(c)
+    return test, rest
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
     from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
+    from kipode.compare import CALIBRATED, compare_approximations
     from kipode.data.bop import BopDataset, dataset_objects
     from kipode.data.testset import synthetic_test_set
-    from kipode.evaluate import evaluate_cases, make_cases
+    from kipode.evaluate import make_cases
     from kipode.keypoints import object_keypoints
-    from kipode.oracle import symmetry_mixtures
+    from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
 
     progress = not args.no_progress
-    approx = parse_approx(args.approx)
+    approximations = _approximations(args.approx)
     check_recursion(args.recursion)
     if args.images_per_object < 1:
         raise ValueError(f"--images-per-object: must be positive, got {args.images_per_object}")
+    deg = args.oracle_pose_noise
     if args.oracle is not None and args.checkpoint is not None:
         raise ValueError("--oracle, --checkpoint: give one of them (the oracle needs no model)")
+    if deg is not None and args.checkpoint is not None:
+        raise ValueError("--oracle-pose-noise, --checkpoint: give one of them (the oracle needs no model)")
     if args.oracle_symmetric and args.oracle is None:
         raise ValueError("--oracle-symmetric: needs --oracle SIGMA_PX (it shapes the oracle's heatmaps)")
+    if args.oracle_symmetric and deg is not None:
+        raise ValueError("--oracle-symmetric, --oracle-pose-noise: give one of them")
+    if deg is not None and not 0 < deg <= MAX_POSE_NOISE_DEG:
+        raise ValueError(f"--oracle-pose-noise: the law's width must be in (0, {MAX_POSE_NOISE_DEG:g}] "
+                         f"degrees, got {deg}")
     if args.oracle is not None and not args.oracle > 0:
         raise ValueError(f"--oracle: the Gaussians' width must be a positive number of pixels, "
                          f"got {args.oracle}")
+    n_cal = 0
+    if CALIBRATED in approximations:
+        n_cal = args.images_per_object if args.calibration_images is None else args.calibration_images
+        if n_cal < 1:
+            raise ValueError(f"--calibration-images: must be positive, got {n_cal}")
+    elif args.calibration_images is not None:
+        raise ValueError("--calibration-images: only with --approx calibrated")
     t0 = time.perf_counter()
     if args.dataset == "synthetic":
-        root = synthetic_test_set(args.seed, args.images_per_object, progress=progress)
+        root = synthetic_test_set(args.seed, args.images_per_object + n_cal, progress=progress)
     else:
         root = Path(args.dataset)
         if not root.is_dir():
@@ -95,11 +155,17 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--dataset: {root} ({args.split}) has no usable records")
     objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
     names = {o.obj_id: o.name for o in objects}
-    if args.oracle is not None:
+    if args.oracle is not None or deg is not None:
         model, meta = None, None
         keypoints = object_keypoints(objects)
         crop_size = 64
-        source = f"{'symmetric ' if args.oracle_symmetric else ''}oracle heatmaps (sigma {args.oracle:g} px)"
+        if deg is not None:
+            blur = args.oracle if args.oracle is not None else 0.5
+            source = (f"pose-uncertain oracle heatmaps ({deg:g} degrees, blur {blur:g} px, true position; "
+                      "the exact distribution is the reference)")
+        else:
+            kind = "symmetric oracle" if args.oracle_symmetric else "oracle"
+            source = f"{kind} heatmaps (sigma {args.oracle:g} px)"
     else:
         model, meta = load_model(args.checkpoint)
         check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
@@ -111,21 +177,55 @@ def run(args: argparse.Namespace) -> int:
     # how many images are asked for; make_cases cuts only the first crops of each object.
     crops = _crop_dataset(list(dataset), keypoints, crop_size, args.seed)
     t1 = time.perf_counter()
-    cases = make_cases(crops, keypoints, model=model, images_per_object=args.images_per_object,
+    cases = make_cases(crops, keypoints, model=model, images_per_object=args.images_per_object + n_cal,
                        oracle_sigma=args.oracle if args.oracle is not None else 1.0,
                        oracle_symmetries=symmetry_mixtures(objects) if args.oracle_symmetric else None,
                        names=names, symmetries={o.obj_id: o.symmetries() for o in objects},
                        progress=progress)
+    laws = None
+    if deg is not None:  # the oracle's heatmaps replace the plain ones (validation crops included)
+        # A margin of half a crop on every side: a heatmap holds the exact marginal only within its
+        # crop, and a turned object's keypoints leave a crop cut 20 % larger than the object.
+        cases, laws = pose_uncertain_oracle(cases, deg, blur=blur, seed=args.seed, margin=crop_size // 2)
+    order = {id(c): i for i, c in enumerate(cases)}
+    cases, val_cases = _split_per_object(cases, args.images_per_object)
+    if laws is not None:
+        laws = [laws[order[id(c)]] for c in cases]
+    if n_cal and not val_cases:
+        raise ValueError(f"--approx calibrated: {root} ({args.split}) has no instances beyond the "
+                         f"{args.images_per_object} test ones per object to fit tau on; lower "
+                         "--images-per-object")
     t_heat = time.perf_counter() - t1
-    result = evaluate_cases(cases, recursion=args.recursion, approx=approx, seed=args.seed,
-                            translation_steps=args.translation_steps, progress=progress)
+    comparison = compare_approximations(cases, approximations, recursion=args.recursion, exact=laws,
+                                        calibration_cases=val_cases if n_cal else None, seed=args.seed,
+                                        translation_steps=args.translation_steps, progress=progress)
+    first = comparison.names[0]
+    result = comparison.results[first]
     print(f"kipode evaluate: {source} on {root} ({args.split}), seed {args.seed}")
     print(result.table())
-    print(f"time: data {t_data:.1f} s, crops + heatmaps {t_heat:.1f} s, distributions {result.seconds:.1f} s "
-          f"({1000 * result.seconds / len(cases):.0f} ms per image)")
+    if len(comparison.names) > 1 or laws is not None:
+        print(f"\napproximations side by side ({len(cases)} test crops):")
+        print(comparison.table())
+    if n_cal:
+        fit = comparison.calibration
+        print(f"calibration crops: {len(val_cases)}, the instances after the first {args.images_per_object} "
+              f"of each object in {args.split} (at most {n_cal} each), disjoint from the {len(cases)} test "
+              f"crops; tau {fit.tau_mean_ll:.3g} (meanLL-optimal, used), {fit.tau_coverage:.3g} "
+              "(coverage-matching)")
+    secs = comparison.seconds
+    print(f"time: data {t_data:.1f} s, crops + heatmaps {t_heat:.1f} s, distributions {secs:.1f} s "
+          f"({1000 * secs / len(cases):.0f} ms per image, {len(comparison.names)} approximation(s)"
+          f"{' and the calibration fit' if n_cal else ''})")
     if args.json:
+        full = comparison.to_json()
+        js = result.to_json()
+        js["approximations"] = full["approximations"]
+        if laws is not None:
+            js["exact"] = full["exact"]
+        if n_cal:
+            js["calibration"] = {**full["calibration"], "validation_crops": len(val_cases)}
         out = Path(args.json)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+        out.write_text(json.dumps(js, indent=2) + "\n")
         print(f"wrote {out}")
     return 0
