@@ -1,11 +1,11 @@
 """kipode: Ki-Pode, keypoint-based implicit pose distribution estimation of rigid objects.
 
 A small library behind step-by-step notebooks. The modules, in the order data flows
-through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distribution``,
-``objects``, ``keypoints``, ``rendering``, ``data``, ``model``, ``checkpoint``, ``train``,
-``oracle``, ``evaluate``, ``calibration``, ``viz``, ``widgets``, ``cli``, and ``toy`` (the exactly
-solvable toy world of the first lessons). Equation numbers refer to Iversen, Haugaard and Buch,
-BMVC 2022.
+through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distribution``, ``objects``,
+``keypoints``, ``rendering``, ``data``, ``model``, ``checkpoint``, ``config``, ``train``, ``oracle``,
+``cases``, ``evaluate``, ``compare``, ``calibration``, ``viz``, ``widgets``, ``cli``, and ``toy`` (the
+exactly solvable toy world of the first lessons). Equation numbers refer to Iversen, Haugaard and
+Buch, BMVC 2022.
 
 What the notebooks use most is re-exported here, imported on first use; so is every submodule
 (``kipode.so3``, ...), so ``import kipode`` itself loads nothing heavy (no torch, no healpy).
@@ -34,8 +34,8 @@ _EXPORTS = {
     "render": "kipode.rendering", "render_scene": "kipode.rendering",
 }
 _SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "rendering", "data",
-               "model", "checkpoint", "config", "train", "oracle", "cases", "evaluate", "calibration", "viz",
-               "widgets", "cli", "toy")
+               "model", "checkpoint", "config", "train", "oracle", "cases", "evaluate", "compare",
+               "calibration", "viz", "widgets", "cli", "toy")
 
 
 def __getattr__(name: str):
