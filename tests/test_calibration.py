@@ -325,20 +325,11 @@ def test_tempering_never_lowers_coverage():
 def _pose_uncertain_cases(n_per_object: int, seed: int, deg: float = 10.0, r: int = 48):
     """Cases of kipode's procedural objects at random rotations, with the pose-uncertain oracle's heatmaps
     (no rendering: the oracle needs only keypoints, the crop's K and the true pose)."""
-    from kipode.cases import EvalCase
     from kipode.keypoints import default_keypoints
     from kipode.objects import procedural_names
-    from kipode.oracle import pose_uncertain_oracle
+    from kipode.oracle import centred_cases, pose_uncertain_oracle
 
-    g, names, cases = GEN(seed), procedural_names(), []
-    for oid, kp in default_keypoints().items():
-        kp = kp.double()
-        z = 0.6
-        f = 0.4 * r * z / float(kp.norm(dim=-1).max())  # the object spans 80 % of the crop
-        K = torch.tensor([[f, 0, (r - 1) / 2], [0, f, (r - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
-        t = torch.tensor([0.0, 0.0, z], dtype=torch.float64)
-        for R in random_rotations(n_per_object, generator=g, dtype=torch.float64):
-            cases.append(EvalCase(names[oid], torch.zeros(16, r, r), kp, K, t, R, t))
+    cases = centred_cases(default_keypoints(), n_per_object, size=r, names=procedural_names(), seed=seed)
     return pose_uncertain_oracle(cases, deg, samples=20000, seed=seed)
 
 

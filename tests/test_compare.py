@@ -18,7 +18,7 @@ from kipode.cases import EvalCase
 from kipode.compare import ApproximationComparison, compare_approximations
 from kipode.evaluate import evaluate_cases, rotation_distribution_for, uniform_ll
 from kipode.likelihood import robust
-from kipode.oracle import oracle_log_heatmaps, pose_uncertain_oracle
+from kipode.oracle import centred_cases, oracle_log_heatmaps, pose_uncertain_oracle
 from kipode.so3 import random_rotations
 from tests.helpers import GEN, one_thread  # noqa: F401  (autouse fixture: one intra-op thread)
 
@@ -43,20 +43,11 @@ def _cases(n_per_object=2, seed=0, names=("a", "b"), sigma=1.5):
 
 
 def _procedural_cases(n_per_object: int, seed: int, r: int = 48):
-    """kipode's procedural objects (their 16 keypoints) at random rotations, heatmaps to be drawn."""
+    """kipode's procedural objects (their 16 keypoints) at random rotations, centred in 48 px crops."""
     from kipode.keypoints import default_keypoints
     from kipode.objects import procedural_names
 
-    g, names, out = GEN(seed), procedural_names(), []
-    for oid, kp in default_keypoints().items():
-        kp = kp.double()
-        z = 0.6
-        f = 0.4 * r * z / float(kp.norm(dim=-1).max())  # the object spans 80 % of the crop
-        K = torch.tensor([[f, 0, (r - 1) / 2], [0, f, (r - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
-        t = torch.tensor([0.0, 0.0, z], dtype=torch.float64)
-        for R in random_rotations(n_per_object, generator=g, dtype=torch.float64):
-            out.append(EvalCase(names[oid], torch.zeros(16, r, r), kp, K, t, R, t))
-    return out
+    return centred_cases(default_keypoints(), n_per_object, size=r, names=procedural_names(), seed=seed)
 
 
 def test_the_table_and_the_json_schema():
