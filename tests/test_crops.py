@@ -242,3 +242,21 @@ def test_photometric_augmentations_stay_in_range_and_are_seeded():
     assert np.allclose(random_gamma(grey, np.random.default_rng(0), 2.0, 2.0), 0.25)  # exact gamma
     with pytest.raises(ValueError, match="img"):
         photometric(np.zeros((4, 4)), np.random.default_rng(0))
+
+
+def test_a_ground_truth_crop_is_centred_and_unscaled():
+    """shift=False and scale_jitter=0: the crop box is the tight box, made square and 20 % larger,
+    centred on it, whatever the generator draws."""
+    tight = (10.0, 20.0, 50.0, 40.0)
+    boxes = {tuple(crop_box(tight, np.random.default_rng(s), scale_jitter=0.0, shift=False))
+             for s in range(5)}
+    assert boxes == {(6.0, 6.0, 54.0, 54.0)}
+    shifted = crop_box(tight, np.random.default_rng(0))
+    assert not np.allclose(shifted, (6.0, 6.0, 54.0, 54.0))
+    K = np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
+    fields = dict(rgb=np.zeros((240, 320, 3), np.uint8), K=K, R=np.eye(3), t=np.array([0, 0, 0.5]), obj_id=1,
+                  bbox_obj=[140, 100, 40, 40])
+    rec = type("Rec", (), fields)()
+    ds = CropDataset([rec, rec], {1: torch.tensor([[0.02, 0.0, 0.0], [-0.02, 0.01, 0.0]])}, crop_size=32,
+                     position_noise=0.0, scale_jitter=0.0, shift=False, seed=3)
+    assert torch.equal(ds[0]["K"], ds[1]["K"])  # nothing drawn: the same crop each time

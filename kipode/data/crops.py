@@ -162,7 +162,8 @@ def _xywh_to_edges(bbox) -> np.ndarray:
     return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5])
 
 
-def crop_box(tight, rng: np.random.Generator, *, pad: float = 1.2, scale_jitter: float = 0.05) -> np.ndarray:
+def crop_box(tight, rng: np.random.Generator, *, pad: float = 1.2, scale_jitter: float = 0.05,
+             shift: bool = True) -> np.ndarray:
     """The paper's crop box around a tight box: square, ``pad`` times larger, scale-jittered,
     randomly shifted with the tight box kept inside.
 
@@ -171,6 +172,8 @@ def crop_box(tight, rng: np.random.Generator, *, pad: float = 1.2, scale_jitter:
         rng: random generator.
         pad: size of the square relative to the tight box's longer side (the paper: 1.2).
         scale_jitter: the side is multiplied by a factor uniform in ``1 +- scale_jitter``.
+        shift: shift the box at random (the paper's protocol); ``False`` centres it on the tight box
+            (a ground-truth crop, with ``scale_jitter=0``).
 
     Returns:
         ``(4,)`` crop box ``(left, top, right, bottom)`` in pixel edge coordinates.
@@ -181,9 +184,9 @@ def crop_box(tight, rng: np.random.Generator, *, pad: float = 1.2, scale_jitter:
         raise ValueError(f"tight: needs right > left and bottom > top, got {tight!r}")
     side = max(w, h) * pad * rng.uniform(1 - scale_jitter, 1 + scale_jitter)
     cx, cy = (l + r) / 2, (t + b) / 2
-    # The shift keeps the tight box inside the crop (when the crop is larger than it).
-    cx += rng.uniform(-1, 1) * max(side - w, 0.0) / 2
-    cy += rng.uniform(-1, 1) * max(side - h, 0.0) / 2
+    if shift:  # keeps the tight box inside the crop (when the crop is larger than it)
+        cx += rng.uniform(-1, 1) * max(side - w, 0.0) / 2
+        cy += rng.uniform(-1, 1) * max(side - h, 0.0) / 2
     return np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
 
 
@@ -220,7 +223,7 @@ def _warp(rgb: np.ndarray, A: np.ndarray, size: int, side: float) -> np.ndarray:
 def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=None, bbox_obj=None,
                 augment: bool = False, sigma: float = 1.0, position_noise: float = 0.010,
                 scale_jitter: float = 0.05, pad: float = 1.2, rotation_deg: float = 15.0,
-                extra_scale: float = 0.10) -> dict:
+                extra_scale: float = 0.10, shift: bool = True) -> dict:
     """Crop one object instance by the paper's protocol, with its heatmap targets.
 
     Args:
@@ -239,6 +242,8 @@ def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=
         pad: crop side relative to the tight box's longer side (1.2).
         rotation_deg, extra_scale: with ``augment``: the crop's rotation range (+- degrees) and a
             further scale jitter.
+        shift: shift the crop box at random (``False``, with ``scale_jitter=0`` and
+            ``position_noise=0``: a ground-truth crop).
 
     Returns:
         dict of ``image`` (3, r, r) float32 RGB in [0, 1]; ``target`` (N, r, r) float32; ``K`` (3, 3)
@@ -273,7 +278,7 @@ def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=
     if bbox_obj is not None and np.all(np.asarray(bbox_obj)[2:] > 0):
         e = _xywh_to_edges(bbox_obj)
         tight = np.array([min(tight[0], e[0]), min(tight[1], e[1]), max(tight[2], e[2]), max(tight[3], e[3])])
-    box = crop_box(tight, rng, pad=pad, scale_jitter=scale_jitter)
+    box = crop_box(tight, rng, pad=pad, scale_jitter=scale_jitter, shift=shift)
     A = crop_matrix(torch.from_numpy(box), crop_size).numpy()
     if augment:
         # Rotate / rescale the crop about its centre; redraw (up to 10 times) while that would push a
@@ -346,7 +351,7 @@ class CropDataset(Dataset):
         if missing:
             raise ValueError(f"keypoints: no keypoints for obj_ids {missing} of the records; "
                              f"given: {sorted(self.keypoints)}")
-        allowed = {"pad", "rotation_deg", "extra_scale"}
+        allowed = {"pad", "rotation_deg", "extra_scale", "shift"}
         if set(crop_kwargs) - allowed:
             raise TypeError(f"CropDataset: unexpected keywords {sorted(set(crop_kwargs) - allowed)}; "
                             f"allowed: {sorted(allowed)}")
