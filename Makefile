@@ -20,7 +20,14 @@ ROOT_FLAG := $(shell [ "$$(id -u)" = 0 ] && echo --allow-root)
 
 .PHONY: lab test venv browser clean
 
-venv: $(STAMP)
+# JupyterLab's settings for this venv: no news pop-up and no update check (both would fetch a website).
+LAB_OVERRIDES := $(VENV)/share/jupyter/lab/settings/overrides.json
+
+venv: $(STAMP) $(LAB_OVERRIDES)
+
+$(LAB_OVERRIDES): Makefile | $(STAMP)
+	@mkdir -p $(dir $@)
+	@printf '%s\n' '{"@jupyterlab/apputils-extension:notification": {"fetchNews": "false", "checkForUpdates": false}}' > $@
 
 $(STAMP): requirements.txt pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,7 +41,7 @@ browser:
 	@bash .ci/ensure-chromium
 
 lab: export OMP_WAIT_POLICY ?= PASSIVE
-lab: $(STAMP)
+lab: $(STAMP) $(LAB_OVERRIDES)
 	$(VENV)/bin/jupyter lab --notebook-dir=notebooks $(ROOT_FLAG) $(LAB_ARGS)
 
 # OpenMP threads that spin while waiting make torch 30-50x slower when the 2 cores are shared
@@ -43,7 +50,7 @@ test: export OMP_WAIT_POLICY ?= PASSIVE
 # Tests and notebooks time no kernels: the eager likelihood kernel spares each process (each notebook
 # kernel) a compile of tens of seconds. A test that checks the compiled path passes compile=True.
 test: export KIPODE_COMPILE ?= 0
-test: $(STAMP) browser
+test: $(STAMP) $(LAB_OVERRIDES) browser
 	$(PY) -m ruff check kipode tests benchmarks
 	$(PY) -m pytest $(PYTEST_ARGS)
 
