@@ -57,7 +57,7 @@ from kipode.evaluate import (
 from kipode.likelihood import approx_label, parse_approx
 from kipode.so3 import check_recursion, grid_size
 
-__all__ = ["CALIBRATED", "ApproximationComparison", "compare_approximations"]
+__all__ = ["CALIBRATED", "ApproximationComparison", "compare_approximations", "named_approximations"]
 
 #: The name of the fitted tau among the approximations of :func:`compare_approximations`.
 CALIBRATED = "calibrated"
@@ -207,6 +207,37 @@ def _exact_distribution(exact, i: int, case: EvalCase, recursion: int) -> Rotati
     return item
 
 
+def named_approximations(approximations) -> dict[str, object]:
+    """Name -> parsed approximation, in the order given; ``"calibrated"`` stays a name to be fitted.
+
+    The one reading of a list of approximations (:func:`compare_approximations` and the command
+    line's ``--approx``): each is parsed by :func:`kipode.likelihood.parse_approx` and named by
+    :func:`kipode.likelihood.approx_label`.
+
+    Raises:
+        ValueError: an empty list, a bad approximation (naming ``approx``) or one given twice.
+
+    Example:
+        >>> list(named_approximations(["coupled", "tau=4", "calibrated"]))
+        ['coupled', 'tau=4', 'calibrated']
+    """
+    if isinstance(approximations, str) or callable(approximations):
+        approximations = [approximations]
+    if len(approximations) == 0:
+        raise ValueError("approximations: empty, give at least one")
+    named: dict[str, object] = {}
+    for a in approximations:
+        if isinstance(a, str) and a.strip().lower() == CALIBRATED:
+            name, spec = CALIBRATED, CALIBRATED
+        else:
+            spec = parse_approx(a)
+            name = approx_label(spec)
+        if name in named:
+            raise ValueError(f"approx: {name!r} is given twice; each approximation once")
+        named[name] = spec
+    return named
+
+
 def compare_approximations(
     cases: Sequence[EvalCase],
     approximations: Sequence = ("coupled", "independent"),
@@ -255,16 +286,13 @@ def compare_approximations(
         raise ValueError("cases: empty, nothing to compare")
     recursion = check_recursion(recursion)
     lv = check_levels(levels)
-    if isinstance(approximations, str) or callable(approximations):
-        approximations = [approximations]
-    if len(approximations) == 0:
-        raise ValueError("approximations: empty, give at least one")
+    named = named_approximations(approximations)
     if exact is not None and isinstance(exact, Sequence) and len(exact) != len(cases):
         raise ValueError(f"exact: {len(exact)} exact answers for {len(cases)} cases; give one per case")
     out = ApproximationComparison(recursion=recursion, levels=lv)
     specs: dict[str, object] = {}
-    for a in approximations:
-        if isinstance(a, str) and a.strip().lower() == CALIBRATED:
+    for name, spec in named.items():
+        if name == CALIBRATED:
             if not calibration_cases:
                 raise ValueError("calibration_cases: 'calibrated' fits its tau on validation crops; pass "
                                  "calibration_cases (disjoint from cases)")
@@ -274,15 +302,11 @@ def compare_approximations(
                                  "validation crops disjoint from the test crops")
             fit = fit_tau(calibration_cases, taus=taus, recursion=recursion, levels=lv, seed=seed,
                           true_position=true_position, translation_steps=translation_steps, progress=progress)
-            name, spec, tau = CALIBRATED, fit.tau_mean_ll, fit.tau_mean_ll
+            spec = tau = fit.tau_mean_ll
             out.calibration, out.calibration_cases = fit, len(calibration_cases)
         else:
-            spec = parse_approx(a)
-            name = approx_label(spec)
             tau = spec if isinstance(spec, float) else getattr(spec, "tau", None) if callable(spec) else None
             tau = float(tau) if isinstance(tau, (int, float)) and not isinstance(tau, bool) else None
-        if name in specs:
-            raise ValueError(f"approx: {name!r} is given twice; each approximation once")
         specs[name] = spec
         out.taus[name] = tau
         out.results[name] = EvaluationResult(recursion=recursion, approx=spec, levels=lv)

@@ -15,7 +15,6 @@ import json
 import time
 from pathlib import Path
 
-from kipode.likelihood import approx_label, parse_approx
 from kipode.so3 import check_recursion
 
 __all__ = ["add_parser", "add_arguments", "run"]
@@ -81,21 +80,6 @@ def _crop_dataset(records, keypoints, crop_size: int, seed: int):
                        position_noise=0.010)
 
 
-def _approximations(values) -> list:
-    """The ``--approx`` values, parsed (``calibrated`` kept as its name); a repeated one is an error."""
-    from kipode.compare import CALIBRATED
-
-    out, seen = [], set()
-    for v in values:
-        spec = CALIBRATED if v.strip().lower() == CALIBRATED else parse_approx(v)
-        name = spec if spec == CALIBRATED else approx_label(spec)
-        if name in seen:
-            raise ValueError(f"--approx: {name!r} is given twice")
-        seen.add(name)
-        out.append(spec)
-    return out
-
-
 def _split_per_object(cases, n_test: int):
     """The first ``n_test`` cases of each object, and the rest (the order within an object kept)."""
     counts: dict[str, int] = {}
@@ -109,7 +93,7 @@ def _split_per_object(cases, n_test: int):
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
     from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
-    from kipode.compare import CALIBRATED, compare_approximations
+    from kipode.compare import CALIBRATED, compare_approximations, named_approximations
     from kipode.data.bop import BopDataset, dataset_objects
     from kipode.data.testset import synthetic_test_set
     from kipode.evaluate import make_cases
@@ -117,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
 
     progress = not args.no_progress
-    approximations = _approximations(args.approx)
+    approximations = list(named_approximations(args.approx).values())  # checked before any work
     check_recursion(args.recursion)
     if args.images_per_object < 1:
         raise ValueError(f"--images-per-object: must be positive, got {args.images_per_object}")
