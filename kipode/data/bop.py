@@ -320,8 +320,8 @@ def find_models_dir(root) -> Path:
 def dataset_objects(root, *, names: dict[int, str] | None = None, obj_ids=None) -> list[ObjectModel]:
     """The objects a BOP dataset brings: its own meshes, symmetries and names, never another's.
 
-    * A dataset written by :func:`kipode.data.synthetic.write_dataset` records the objects it shows
-      (``kipode_synthetic.json`` in each split): kipode's procedural objects come back as
+    * A dataset written by :func:`kipode.data.synthetic.write_dataset` names the objects of its
+      models folder (``models/kipode_objects.json``): kipode's procedural objects come back as
       :func:`kipode.objects.make_object` builds them (the exact meshes, so the same keypoints as
       the shipped model's); other objects (``render --models``) keep their recorded names.
     * Any other dataset: :func:`kipode.objects.load_bop_objects` on its models folder (names from
@@ -337,10 +337,10 @@ def dataset_objects(root, *, names: dict[int, str] | None = None, obj_ids=None) 
     """
     from kipode.objects import OBJECT_NAMES, load_bop_objects, make_object
 
-    root = Path(root)
-    recorded: dict[int, str] = {}
-    for settings in sorted(root.glob("*/kipode_synthetic.json")):
-        recorded.update({int(k): str(v) for k, v in read_json(settings).get("objects", {}).items()})
+    models = find_models_dir(root)
+    recorded: dict[int, str] = {}  # kipode's writer names the objects of its models folder
+    if (models / "kipode_objects.json").is_file():
+        recorded = {int(k): str(v) for k, v in read_json(models / "kipode_objects.json").items()}
     want = None if obj_ids is None else {int(i) for i in obj_ids}
     procedural = {i: n for i, n in recorded.items() if n in OBJECT_NAMES and OBJECT_NAMES.index(n) + 1 == i}
     if recorded and set(procedural) == set(recorded) and not names:
@@ -352,7 +352,7 @@ def dataset_objects(root, *, names: dict[int, str] | None = None, obj_ids=None) 
         return [make_object(procedural[i]) for i in ids]
     label = {**recorded, **(names or {})} or None
     ids = None if want is None else sorted(want)
-    return load_bop_objects(find_models_dir(root), names=label, obj_ids=ids)
+    return load_bop_objects(models, names=label, obj_ids=ids)
 
 
 #: What to fetch when no LM-O is at hand (the BOP'19 test images, the models and the base files).
