@@ -18,7 +18,14 @@ import torch
 
 from kipode._checks import as_tensor, check_finite, check_shape
 
-__all__ = ["transform_points", "project", "crop_matrix", "crop_intrinsics", "check_intrinsics"]
+__all__ = [
+    "transform_points",
+    "project",
+    "crop_matrix",
+    "crop_intrinsics",
+    "check_intrinsics",
+    "crop_view_rotation",
+]
 
 
 def check_intrinsics(K: torch.Tensor, name: str = "K") -> None:
@@ -151,3 +158,49 @@ def crop_intrinsics(K, box, size: int) -> torch.Tensor:
     check_intrinsics(K)
     A = crop_matrix(as_tensor(box, "box", dtype=K.dtype), size)
     return A @ K
+
+
+def crop_view_rotation(K, size: int) -> torch.Tensor:
+    """The rotation ``view_R_cam`` of the virtual camera that looks through the centre of a crop.
+
+    A crop is a view of its own: its optical axis is the ray through the crop's centre pixel
+    ``c = (r - 1) / 2`` and its x axis points along the crop's ``+u`` direction there. Turned by
+    ``view_R_cam``, an object's rotation ``cam_R_obj`` becomes ``view_R_obj = view_R_cam @ cam_R_obj``:
+    the rotation the crop's pixels show, the same for an object anywhere in the image and for a
+    crop rotated in-plane (the training augmentation). A method that reads the rotation from the
+    crop's appearance alone (IPDF, :mod:`kipode.baselines.ipdf`) predicts ``view_R_obj``; Ki-Pode's
+    heatmaps need no such turn, since they carry the crop's intrinsics ``K`` into the likelihood.
+
+    Args:
+        K: ``(*, 3, 3)`` intrinsics of the crop (:func:`crop_intrinsics`), pixels; an in-plane
+            rotated crop's ``K`` (a rotation of pixel coordinates times ``K``) is fine.
+        size: the crop side ``r`` in pixels.
+
+    Returns:
+        ``(*, 3, 3)`` rotation matrices, rows the view's x, y, z axes in camera coordinates
+        (dtype and device of ``K``). The identity for a crop whose principal point is its centre
+        and whose pixel axes are the image's.
+
+    Example:
+        >>> K = torch.tensor([[200.0, 0, 31.5], [0, 200.0, 31.5], [0, 0, 1]])
+        >>> crop_view_rotation(K, 64)
+        tensor([[1., 0., 0.],
+                [0., 1., 0.],
+                [0., 0., 1.]])
+    """
+    K = as_tensor(K, "K")
+    if not K.is_floating_point():
+        K = K.to(torch.get_default_dtype())
+    check_shape(K, ("*", 3, 3), "K")
+    check_finite(K, "K")
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"size: must be a positive int (the crop side in pixels), got {size!r}")
+    c = (size - 1) / 2
+    K_inv = torch.linalg.inv(K)  # (*, 3, 3)
+    z = K_inv @ torch.tensor([c, c, 1.0], dtype=K.dtype, device=K.device)  # ray through the centre
+    z = z / torch.linalg.norm(z, dim=-1, keepdim=True)
+    e = K_inv[..., :, 0]  # the direction one pixel along +u moves the ray
+    x = e - (e * z).sum(-1, keepdim=True) * z  # its part orthogonal to the axis
+    x = x / torch.linalg.norm(x, dim=-1, keepdim=True)
+    y = torch.cross(z, x, dim=-1)  # right-handed: x right, y down, z forward
+    return torch.stack([x, y, z], dim=-2)

@@ -19,7 +19,7 @@ from tqdm.auto import tqdm
 
 from kipode._checks import as_tensor
 
-__all__ = ["EvalCase", "make_cases"]
+__all__ = ["EvalCase", "make_cases", "select_items"]
 
 
 @dataclass
@@ -54,6 +54,49 @@ def _item_value(item, key):
             raise KeyError(f"dataset item: missing key {key!r}; has {sorted(item)}")
         return item[key]
     return getattr(item, key)
+
+
+def select_items(dataset: Iterable, images_per_object: int | None = None) -> tuple[Iterable, int | None]:
+    """The items of a crop dataset the protocol scores: the first ``images_per_object`` of each object.
+
+    A crop dataset over BOP records (with ``records`` and ``__getitem__``, like
+    ``kipode.data.crops.CropDataset``) is picked by its records' obj_ids first, so only the crops
+    kept are cut; any other iterable is filtered as it is read. Every method is scored on the
+    items this gives (Ki-Pode's :func:`make_cases`, IPDF's :func:`kipode.baselines.ipdf.evaluate_ipdf`).
+
+    Args:
+        dataset: crop items (dicts or objects with ``obj_id``).
+        images_per_object: at most this many items of each object (``None``: all).
+
+    Returns:
+        ``(items, count)``: an iterable of the kept items in the dataset's order, and their number
+        (``None`` when it is not known before reading).
+    """
+    if images_per_object is not None and (not isinstance(images_per_object, int) or images_per_object < 1):
+        raise ValueError(f"images_per_object: must be a positive int, got {images_per_object!r}")
+    total = len(dataset) if hasattr(dataset, "__len__") else None
+    if images_per_object is None:
+        return dataset, total
+    records = getattr(dataset, "records", None)
+    if records is not None and hasattr(dataset, "__getitem__"):
+        seen: dict[int, int] = {}
+        picked = []
+        for i, rec in enumerate(records):
+            oid = int(rec.obj_id)
+            if seen.get(oid, 0) < images_per_object:
+                seen[oid] = seen.get(oid, 0) + 1
+                picked.append(i)
+        return (dataset[i] for i in picked), len(picked)
+
+    def filtered():
+        counts: dict[int, int] = {}
+        for item in dataset:
+            oid = int(_item_value(item, "obj_id"))
+            if counts.get(oid, 0) < images_per_object:
+                counts[oid] = counts.get(oid, 0) + 1
+                yield item
+
+    return filtered(), None
 
 
 def make_cases(
@@ -92,8 +135,6 @@ def make_cases(
     Returns:
         A list of :class:`EvalCase`, in the dataset's order.
     """
-    if images_per_object is not None and (not isinstance(images_per_object, int) or images_per_object < 1):
-        raise ValueError(f"images_per_object: must be a positive int, got {images_per_object!r}")
     from kipode.objects import OBJECT_NAMES, make_object, procedural_names
 
     names = dict(procedural_names() if names is None else names)
@@ -105,7 +146,6 @@ def make_cases(
                          "a model draws its own heatmaps")
     mixtures = {int(oid): (v if isinstance(v, tuple) else (v, None))
                 for oid, v in (oracle_symmetries or {}).items()}
-    counts: dict[int, int] = {}
     pending: list[dict] = []
     cases: list[EvalCase] = []
 
@@ -135,29 +175,13 @@ def make_cases(
                 symmetries=symmetries.get(oid)))
         pending.clear()
 
-    source: Iterable = dataset
-    total = len(dataset) if hasattr(dataset, "__len__") else None
-    records = getattr(dataset, "records", None)
-    if images_per_object is not None and records is not None and hasattr(dataset, "__getitem__"):
-        # A crop dataset over BOP records: pick the items from the records' obj_ids first, so
-        # that only the crops kept are cut.
-        seen: dict[int, int] = {}
-        picked = []
-        for i, rec in enumerate(records):
-            oid = int(rec.obj_id)
-            if seen.get(oid, 0) < images_per_object:
-                seen[oid] = seen.get(oid, 0) + 1
-                picked.append(i)
-        source, total = (dataset[i] for i in picked), len(picked)
+    source, total = select_items(dataset, images_per_object)
     bar = tqdm(source, desc="heatmaps" if model is not None else "oracle heatmaps", total=total,
                disable=not progress, unit="img", file=sys.stderr)
     for item in bar:
         oid = int(_item_value(item, "obj_id"))
-        if images_per_object is not None and counts.get(oid, 0) >= images_per_object:
-            continue
         if oid not in keypoints:
             raise ValueError(f"keypoints: no keypoints for obj_id {oid}; have {sorted(keypoints)}")
-        counts[oid] = counts.get(oid, 0) + 1
         pending.append({
             "obj_id": oid,
             "image": as_tensor(_item_value(item, "image"), "image").to(torch.float32),

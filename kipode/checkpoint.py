@@ -63,7 +63,17 @@ __all__ = [
 FORMAT = "kipode-checkpoint"
 FORMAT_VERSION = 1
 DEFAULT_MODEL_NAME = "default.pt"
-_REQUIRED_META = ("objects", "keypoints", "n_keypoints", "crop_size", "width")
+_REQUIRED_META = ("objects", "crop_size", "width")
+#: What else each method's metadata holds (an IPDF network has no keypoints, but its ``"ipdf"`` options).
+_REQUIRED_BY_METHOD = {"kipode": ("keypoints", "n_keypoints"), "ipdf": ("ipdf",)}
+
+
+def _missing_meta(meta: Mapping) -> list[str]:
+    """The keys ``meta`` lacks for its method (``"kipode"`` when it names none)."""
+    method = meta.get("method", "kipode")
+    if method not in _REQUIRED_BY_METHOD:
+        return [f"method (one of {sorted(_REQUIRED_BY_METHOD)}, got {method!r})"]
+    return [k for k in _REQUIRED_META + _REQUIRED_BY_METHOD[method] if k not in meta]
 
 
 class CheckpointError(ValueError):
@@ -83,13 +93,16 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parents[1] / "data" / "models" / DEFAULT_MODEL_NAME
 
 
-def model_metadata(model: KeypointUNet, keypoints: dict, *, crop_size: int, names: dict | None = None,
+def model_metadata(model, keypoints: dict | None, *, crop_size: int, names: dict | None = None,
                    **extra: Any) -> dict:
-    """The metadata dict of a model: the architecture, the objects and their keypoints.
+    """The metadata dict of a model: the method, the architecture, the objects and their keypoints.
 
     Args:
-        model: the network.
-        keypoints: ``{obj_id: (N, 3) keypoints in metres}`` for every id of ``model.obj_ids``.
+        model: the network: a ``KeypointUNet`` (``"method": "kipode"``) or an IPDF network
+            (:class:`kipode.baselines.ipdf.IPDF`: ``"method": "ipdf"``, its options under ``"ipdf"``,
+            no keypoints).
+        keypoints: ``{obj_id: (N, 3) keypoints in metres}`` for every id of ``model.obj_ids``
+            (not read for IPDF).
         crop_size: the crop side ``r`` the network was trained on.
         names: optional ``{obj_id: name}``.
         **extra: anything JSON-serialisable to add (step, epoch, history, args, ...).
@@ -98,6 +111,14 @@ def model_metadata(model: KeypointUNet, keypoints: dict, *, crop_size: int, name
         A JSON-serialisable dict.
     """
     names = names or {}
+    objects = [{"name": str(names.get(i, f"obj_{i:06d}")), "obj_id": int(i)} for i in model.obj_ids]
+    from kipode import __version__
+
+    if getattr(model, "method", "kipode") == "ipdf":
+        meta = {"method": "ipdf", "objects": objects, "crop_size": int(crop_size), "width": model.width,
+                "ipdf": model.config(), "kipode_version": __version__, "torch_version": torch.__version__}
+        meta.update(extra)
+        return meta
     missing = [i for i in model.obj_ids if i not in keypoints]
     if missing:
         raise ValueError(f"keypoints: no keypoints for object ids {missing}")
@@ -107,10 +128,9 @@ def model_metadata(model: KeypointUNet, keypoints: dict, *, crop_size: int, name
         if tuple(k.shape) != (model.n_keypoints, 3):
             raise ValueError(f"keypoints[{i}]: expected shape ({model.n_keypoints}, 3), got {tuple(k.shape)}")
         kp[str(i)] = [[float(c) for c in row] for row in k.tolist()]
-    from kipode import __version__
-
     meta = {
-        "objects": [{"name": str(names.get(i, f"obj_{i:06d}")), "obj_id": int(i)} for i in model.obj_ids],
+        "method": "kipode",
+        "objects": objects,
         "keypoints": kp,
         "n_keypoints": model.n_keypoints,
         "crop_size": int(crop_size),
@@ -205,7 +225,7 @@ def save_checkpoint(path: str | Path, model: KeypointUNet, meta: dict, *, traini
         The path written.
     """
     path = Path(path)
-    missing = [k for k in _REQUIRED_META if k not in meta]
+    missing = _missing_meta(meta)
     if missing:
         raise ValueError(f"meta: missing keys {missing}")
     meta = dict(meta, dtype="float16" if half else "float32", format_version=FORMAT_VERSION)
@@ -259,7 +279,7 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
         meta = json.loads(payload["meta"])
     except (KeyError, TypeError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{path}: the metadata is missing or not valid JSON ({err})") from err
-    missing = [k for k in _REQUIRED_META if k not in meta]
+    missing = _missing_meta(meta)
     if missing:
         raise CheckpointError(f"{path}: the metadata lacks {missing}")
     state = payload.get("state_dict")
@@ -278,9 +298,10 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
         device: where the model goes.
 
     Returns:
-        ``(model, meta)``: the :class:`~kipode.model.KeypointUNet` and the metadata dict (objects,
-        keypoints, crop size, width, training step, ...; :func:`keypoints_from_meta` turns its
-        keypoints into tensors).
+        ``(model, meta)``: the :class:`~kipode.model.KeypointUNet` (or, for a checkpoint whose
+        ``meta["method"]`` is ``"ipdf"``, the :class:`kipode.baselines.ipdf.IPDF` network) and the
+        metadata dict (objects, keypoints, crop size, width, training step, ...;
+        :func:`keypoints_from_meta` turns its keypoints into tensors).
 
     Raises:
         FileNotFoundError: no such file (for the default model: says how to train one).
@@ -294,15 +315,23 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
                                     "or pass a checkpoint path")
     ckpt = load_checkpoint(path)
     meta = ckpt["meta"]
+    ipdf = meta.get("method", "kipode") == "ipdf"
     try:
         obj_ids = [int(o["obj_id"]) for o in meta["objects"]]
-        model = KeypointUNet(obj_ids, int(meta["n_keypoints"]), width=float(meta["width"]))
+        if ipdf:
+            from kipode.baselines.ipdf import IPDF
+
+            model = IPDF(obj_ids, **dict(meta["ipdf"], width=float(meta["width"])))
+        else:
+            model = KeypointUNet(obj_ids, int(meta["n_keypoints"]), width=float(meta["width"]))
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: the metadata does not describe a valid network ({err})") from err
-    kp = meta["keypoints"]
-    bad = [i for i in obj_ids if str(i) not in kp or len(kp[str(i)]) != model.n_keypoints]
-    if bad:
-        raise CheckpointError(f"{path}: the metadata has no {model.n_keypoints} keypoints for objects {bad}")
+    if not ipdf:
+        kp = meta["keypoints"]
+        bad = [i for i in obj_ids if str(i) not in kp or len(kp[str(i)]) != model.n_keypoints]
+        if bad:
+            raise CheckpointError(f"{path}: the metadata has no {model.n_keypoints} keypoints for "
+                                  f"objects {bad}")
     own = model.state_dict()
     missing = sorted(set(own) - set(ckpt["state_dict"]))
     unexpected = sorted(set(ckpt["state_dict"]) - set(own))
@@ -311,8 +340,9 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
         detail = (f"missing {missing[:4]}, unexpected {unexpected[:4]}, "
                   f"wrong shape {[(k, tuple(ckpt['state_dict'][k].shape)) for k in wrong[:3]]}")
         raise CheckpointError(f"{path}: the tensors do not match the network its metadata describes "
-                              f"(width={meta['width']}, {len(obj_ids)} objects, "
-                              f"N={meta['n_keypoints']}): {detail}")
+                              f"({meta.get('method', 'kipode')}, width={meta['width']}, "
+                              f"{len(obj_ids)} objects, "
+                              f"{meta['ipdf'] if ipdf else 'N=' + str(meta['n_keypoints'])}): {detail}")
     model.load_state_dict(ckpt["state_dict"])
     for k, v in model.state_dict().items():
         if v.is_floating_point() and not bool(torch.isfinite(v).all()):
@@ -335,10 +365,14 @@ def check_same_network(meta: dict, path: str | Path, model: KeypointUNet, crop_s
         crop_size: this run's crop side in pixels.
 
     Raises:
-        ValueError: naming the first of ``crop_size``, ``width``, ``n_keypoints`` and the object ids
-            that differs, with the checkpoint's value and this run's.
+        ValueError: naming the first of the method, ``crop_size``, ``width``, ``n_keypoints`` (IPDF:
+            its options) and the object ids that differs, with the checkpoint's value and this run's.
     """
-    for key, want in (("crop_size", crop_size), ("width", model.width), ("n_keypoints", model.n_keypoints)):
+    method = getattr(model, "method", "kipode")
+    if meta.get("method", "kipode") != method:
+        raise ValueError(f"{path}: is a {meta.get('method', 'kipode')} network, this run trains {method}")
+    extra = (("ipdf", model.config()),) if method == "ipdf" else (("n_keypoints", model.n_keypoints),)
+    for key, want in (("crop_size", crop_size), ("width", model.width)) + extra:
         if meta[key] != want:
             raise ValueError(f"{path}: was trained with {key}={meta[key]}, this run has {want}")
     ids = [o["obj_id"] for o in meta["objects"]]
@@ -430,7 +464,7 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
     dst = Path(dst)
     model, meta = load_model(src)
     history = dict(meta.get("history", {}))
-    if "sigma" in meta and "entropy_floor" in history:
+    if "sigma" in meta and "entropy_floor" in history and meta.get("method", "kipode") == "kipode":
         history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)
         meta = dict(meta, history=history)
     save_checkpoint(dst, model, meta, half=half)

@@ -10,10 +10,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["TrainConfig", "quick_config", "PRECISIONS"]
+__all__ = ["TrainConfig", "quick_config", "PRECISIONS", "METHODS"]
 
 #: The values of ``TrainConfig.precision``.
-PRECISIONS = ("auto", "fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+#: The values of ``TrainConfig.method``: Ki-Pode's keypoint U-Net, or the IPDF baseline.
+METHODS = ("kipode", "ipdf")
 
 
 @dataclass
@@ -21,11 +23,14 @@ class TrainConfig:
     """Everything a training run depends on (the command line's options).
 
     Attributes:
+        method: ``"kipode"`` (the keypoint U-Net, Eq. 7 loss) or ``"ipdf"`` (the IPDF baseline,
+            :mod:`kipode.baselines.ipdf`: the same encoder, data, crops and augmentations).
         dataset: ``"synthetic"`` (kipode's procedural objects, written under ``<out>/synthetic``)
             or the root of a BOP dataset.
         out: output folder (checkpoints, history, loss curve).
         epochs: passes over the training crops.
-        batch_size: crops per step.
+        batch_size: crops per step: the global batch, over all processes under torchrun (each of
+            K processes takes ``batch_size / K``; a multiple of K).
         crop_size: crop side r in pixels, a multiple of 32.
         width: channel multiplier of the U-Net (1.0 = the paper's ResNet-18 U-Net).
         lr: peak learning rate of AdamW.
@@ -33,7 +38,8 @@ class TrainConfig:
         seed: seeds the weights, the batch order, the augmentations and the synthetic data.
         device: ``"cpu"``, ``"cuda"`` or ``"mps"``.
         resume: continue from ``<out>/last.pt`` when it exists.
-        quick: a handful of steps on a tiny set (tests, notebooks); also on under ``quick_mode()``.
+        quick: the run used quick mode's settings (a handful of steps on a tiny set), as
+            :func:`quick_config` makes them; recorded, never applied by ``train`` itself.
         objects: names of the procedural objects for ``dataset="synthetic"`` (default: all).
         images_per_object: synthetic training instances per object (images hold 1 to 3 objects,
             so about ``images_per_object * n_objects / 2`` images are rendered).
@@ -44,7 +50,8 @@ class TrainConfig:
         log_every: print a line every this many steps.
         max_steps: stop after this many steps in all (``None``: run all epochs).
         threads: ``torch.set_num_threads`` (``None``: leave torch's default).
-        workers: DataLoader worker processes.
+        workers: DataLoader worker processes reading the crops (0: this process); the items are
+            seeded, so the batches are the same for any number.
         augment: the paper's training augmentations.
         n_keypoints: keypoints per object (paper: 16).
         sigma: standard deviation of the target Gaussians in pixels (paper: 1). Its blur stays in the
@@ -56,15 +63,22 @@ class TrainConfig:
             e.g. on more data); the optimizer and learning-rate schedule start afresh.
         export: also write the final model (and its curve and history) to this ``.pt`` path.
         half: store the exported model's weights as float16.
-        precision: ``"auto"`` (float16 autocast on CUDA, float32 elsewhere), ``"bf16"`` (bfloat16
-            autocast, CPU or CUDA) or ``"fp32"``.
+        precision: ``"auto"`` (float16 autocast with a gradient scaler on CUDA, float32
+            elsewhere), ``"fp16"`` (the same, CUDA only), ``"bf16"`` (bfloat16 autocast, CPU or
+            CUDA) or ``"fp32"``.
         train_split, val_split: BOP split names of a dataset folder (``val_split`` missing:
             the last 5 % of the training images' crops are held out).
         cache_gb: keep up to this many GB of decoded training images in memory.
         plot: draw ``loss_curve.png`` (at the end, and at epoch ends at most once a minute).
         progress: show tqdm progress bars (training steps, writing the synthetic data); the log
             lines are printed either way.
+        ipdf_hidden, ipdf_layers, ipdf_frequencies: with ``method="ipdf"``: the MLP's units per
+            layer, its hidden layers and the positional encoding's frequencies.
+        ipdf_queries_recursion: with ``method="ipdf"``: HEALPix level of each step's query grid
+            (``72 * 8**s`` rotations besides the truth; 2: 4 608).
     """
+
+    method: str = "kipode"
 
     dataset: str = "synthetic"
     out: str = "runs/train"
@@ -102,6 +116,10 @@ class TrainConfig:
     cache_gb: float = 4.0
     plot: bool = True
     progress: bool = True
+    ipdf_hidden: int = 256
+    ipdf_layers: int = 4
+    ipdf_frequencies: int = 3
+    ipdf_queries_recursion: int = 2
 
     def check(self) -> TrainConfig:
         """Raise a ``ValueError`` naming the first bad option; return self."""
@@ -122,6 +140,18 @@ class TrainConfig:
             raise ValueError("val_every, val_images_per_object and workers must be >= 0")
         if not 0 <= self.val_recursion <= 4:
             raise ValueError(f"val_recursion: must be in 0..4, got {self.val_recursion}")
+        if self.method not in METHODS:
+            raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
+        for name in ("ipdf_hidden", "ipdf_layers"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be a positive int, got {getattr(self, name)!r}")
+        if not isinstance(self.ipdf_frequencies, int) or self.ipdf_frequencies < 0:
+            raise ValueError(f"ipdf_frequencies: must be an int >= 0, got {self.ipdf_frequencies!r}")
+        if not isinstance(self.ipdf_queries_recursion, int) or not 0 <= self.ipdf_queries_recursion <= 3:
+            raise ValueError(f"ipdf_queries_recursion: must be in 0..3, got {self.ipdf_queries_recursion!r}")
+        if self.method == "ipdf" and (self.init_backbone or self.pretrained):
+            raise ValueError("init_backbone, pretrained: only for method 'kipode' (IPDF starts from random "
+                             "weights, as the comparison with Ki-Pode's first stage needs)")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision: must be one of {PRECISIONS}, got {self.precision!r}")
         if self.max_steps is not None and self.max_steps < 1:
@@ -132,13 +162,22 @@ class TrainConfig:
 def quick_config(**overrides) -> TrainConfig:
     """The settings of quick mode: two objects, a few tiny crops, a few steps (seconds on a CPU).
 
+    Every keyword given wins over quick mode's value (the command line passes the options the user
+    gave); an ``epochs`` given without ``max_steps`` also lifts quick mode's cap of 4 steps, so the
+    run trains the epochs asked for.
+
     Example:
         >>> c = quick_config(out="/tmp/x")
         >>> c.crop_size, c.width, c.max_steps
         (32, 0.25, 4)
+        >>> c = quick_config(epochs=2, width=0.5)
+        >>> c.epochs, c.max_steps, c.width, c.crop_size
+        (2, None, 0.5, 32)
     """
     base = dict(objects=["box", "clamp"], images_per_object=3, val_images_per_object=1, epochs=4,
                 batch_size=4, crop_size=32, width=0.25, max_steps=4, val_every=0, val_recursion=0,
                 log_every=1, quick=True, n_keypoints=16)
+    if "epochs" in overrides and "max_steps" not in overrides:
+        base["max_steps"] = None
     base.update(overrides)
     return TrainConfig(**base)

@@ -445,9 +445,9 @@ def kl_divergence(p: RotationDistribution, q: RotationDistribution) -> float:
         raise TypeError(f"p, q: expected two RotationDistributions, got {type(p).__name__} and "
                         f"{type(q).__name__}")
     same = p.recursion is not None and p.recursion == q.recursion and p.grid.device == q.grid.device
-    log_q = q.log_density if same else q.log_likelihood(p.grid.to(q.grid.dtype))
     mass = p.mass.to(torch.float64)
-    keep = mass > 0
-    diff = p.log_density.to(torch.float64)[keep] - log_q.to(torch.float64)[keep]
+    keep = mass > 0  # only p's cells with mass count (and only they are read from q)
+    log_q = q.log_density[keep] if same else q.log_likelihood(p.grid[keep].to(q.grid.dtype))
+    diff = p.log_density.to(torch.float64)[keep] - log_q.to(torch.float64)
     kl = float((mass[keep] * diff).sum())
     return max(0.0, kl) if same else kl  # on one grid KL >= 0: a negative value is float rounding

@@ -231,13 +231,26 @@ class ObjectResult:
 
     def add(self, dist, case: EvalCase, generator: torch.Generator | None = None) -> None:
         """Score one image: append the numbers of ``dist`` (its rotation distribution) at ``case``'s truth."""
-        R = as_tensor(case.R, "R").to(dist.grid.dtype)
+        self.score(dist, case.R, case.symmetries, generator)
+
+    def score(self, dist, R, symmetries: torch.Tensor | None = None,
+              generator: torch.Generator | None = None) -> None:
+        """Score one image from its distribution and true rotation ``R`` ``(3, 3)`` (any method's:
+        Ki-Pode's through :meth:`add`, IPDF's from :func:`kipode.baselines.ipdf.evaluate_ipdf`).
+
+        Args:
+            dist: the image's ``RotationDistribution``.
+            R: ``(3, 3)`` the true rotation ``cam_R_obj``.
+            symmetries: ``(S, 3, 3)`` the object's symmetries (identity first), or ``None``.
+            generator: for the tie-breaking draw of the credible mass.
+        """
+        R = as_tensor(R, "R").to(dist.grid.dtype)
         self.log_likelihoods.append(float(dist.log_likelihood(R)))
         self.spreads.append(float(dist.spread(R)))
         self.credible_masses.append(float(randomized_credible_mass(dist, R, generator=generator)))
         self.true_masses.append(float(symmetric_mass(dist, R, torch.eye(3, dtype=R.dtype)[None])))
-        if _has_symmetry(case.symmetries):
-            self.symmetric_masses.append(float(symmetric_mass(dist, R, case.symmetries)))
+        if _has_symmetry(symmetries):
+            self.symmetric_masses.append(float(symmetric_mass(dist, R, symmetries)))
 
 
 @dataclass
@@ -246,10 +259,13 @@ class EvaluationResult:
 
     Attributes:
         recursion: the HEALPix level of the grid.
-        approx: the approximation (``"coupled"``, ``"independent"``, a tau or a callable).
+        approx: the approximation (``"coupled"``, ``"independent"``, a tau or a callable); ``None``
+            for a method whose network gives the density itself (IPDF).
         levels: the credible levels of the coverage.
         objects: name -> :class:`ObjectResult`, in the order first seen.
         seconds: wall-clock time of computing the distributions.
+        method: ``"kipode"`` (keypoint heatmaps and Eq. 4 / 6) or ``"ipdf"``
+            (:mod:`kipode.baselines.ipdf`).
     """
 
     recursion: int
@@ -257,6 +273,7 @@ class EvaluationResult:
     levels: tuple[float, ...] = DEFAULT_LEVELS
     objects: dict[str, ObjectResult] = field(default_factory=dict)
     seconds: float = 0.0
+    method: str = "kipode"
 
     @property
     def uniform_ll(self) -> float:
@@ -282,9 +299,10 @@ class EvaluationResult:
         return coverage([c for o in self.objects.values() for c in o.credible_masses], self.levels)
 
     def to_json(self) -> dict:
-        """The JSON of ``evaluate --json``: ``{"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects":
-        {name: {"mean_ll", "n", "spread_deg", "coverage": {"0.5", "0.9", "0.95"}}}}``."""
+        """The JSON of ``evaluate --json``: ``{"method", "recursion", "uniform_ll", "upper_bound", "mean_ll",
+        "objects": {name: {"mean_ll", "n", "spread_deg", "coverage": {"0.5", "0.9", "0.95"}}}}``."""
         return {
+            "method": self.method,
             "recursion": int(self.recursion),
             "uniform_ll": float(self.uniform_ll),
             "upper_bound": float(self.upper_bound),
@@ -300,12 +318,17 @@ class EvaluationResult:
             },
         }
 
+    def _source(self) -> str:
+        if self.approx is None:
+            return f"method {self.method} (the network's own density)"
+        return f"approx {approx_label(self.approx)}"
+
     def table(self) -> str:
         """A plain-text per-object table beside the uniform baseline and the upper bound."""
         cov_head = "".join(f"  cov{level_key(a):<5}" for a in self.levels)
         lines = [
             f"HEALPix recursion {self.recursion} (M = {grid_size(self.recursion)}), "
-            f"approx {approx_label(self.approx)}; uniform {self.uniform_ll:.3f}, "
+            f"{self._source()}; uniform {self.uniform_ll:.3f}, "
             f"upper bound {self.upper_bound:.3f}",
             f"{'object':<12}{'n':>4}{'meanLL':>9}{'spread_deg':>11}{cov_head}"
             f"{'  true mass':>11}{'  sym mass':>10}",

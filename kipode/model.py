@@ -52,6 +52,7 @@ from kipode._checks import ShapeError, as_tensor, check_finite, check_shape, fla
 __all__ = [
     "KeypointUNet",
     "ResNet18Encoder",
+    "ObjectIndex",
     "load_imagenet_weights",
     "heatmap_cross_entropy",
     "heatmap_loss",
@@ -60,10 +61,10 @@ __all__ = [
 ]
 
 # ImageNet statistics (torchvision's), applied inside the model so inputs are plain [0, 1] RGB.
-_IMAGENET_MEAN = (0.485, 0.456, 0.406)
-_IMAGENET_STD = (0.229, 0.224, 0.225)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
 # Encoder levels are at /2 ... /32: the crop side must be a multiple of this.
-_STRIDE = 32
+STRIDE = 32
 
 
 def _channels(base: int, width: float) -> int:
@@ -150,6 +151,44 @@ def _conv_relu(c_in: int, c_out: int, kernel: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, kernel, padding=kernel // 2), nn.ReLU(inplace=True))
 
 
+class ObjectIndex(nn.Module):
+    """The position of each BOP object id in a network's list of objects (its head block, its row
+    of a one-hot code), as a look-up table that moves with the network's device.
+
+    Args:
+        obj_ids: the ids the network serves, in order (small non-negative ints, as in BOP).
+
+    Shape:
+        ``forward(obj_ids)``: ids of any shape -> ``int64`` positions of the same shape; a
+        ``ValueError`` names the ids the network does not serve.
+
+    Example:
+        >>> ObjectIndex([3, 7])([7, 3, 7])
+        tensor([1, 0, 1])
+    """
+
+    def __init__(self, obj_ids: Sequence[int]):
+        super().__init__()
+        self.obj_ids = tuple(int(i) for i in obj_ids)
+        if not self.obj_ids or min(self.obj_ids) < 0 or len(set(self.obj_ids)) != len(self.obj_ids):
+            raise ValueError(f"obj_ids: need non-negative ids without repeats, got {list(self.obj_ids)}")
+        table = torch.full((max(self.obj_ids) + 1,), -1, dtype=torch.long)
+        table[torch.tensor(self.obj_ids)] = torch.arange(len(self.obj_ids))
+        self.register_buffer("table", table, persistent=False)
+
+    def forward(self, obj_ids) -> torch.Tensor:
+        ids = as_tensor(obj_ids, "obj_ids").to(device=self.table.device)
+        if ids.is_floating_point() or ids.dtype == torch.bool:
+            raise ValueError(f"obj_ids: must be integers, got dtype {ids.dtype}")
+        ids = ids.long()
+        known = (ids >= 0) & (ids < self.table.numel())
+        blocks = torch.where(known, self.table[ids.clamp(0, self.table.numel() - 1)], -1)
+        if bool((blocks < 0).any()):
+            bad = sorted({int(i) for i in ids[blocks < 0].tolist()})
+            raise ValueError(f"obj_ids: unknown object ids {bad}; this model serves {list(self.obj_ids)}")
+        return blocks
+
+
 class KeypointUNet(nn.Module):
     """The Ki-Pode keypoint network: ResNet-18 U-Net with one N-channel log-softmax head per object.
 
@@ -202,12 +241,9 @@ class KeypointUNet(nn.Module):
         self.fuse = _conv_relu(ch(128) + ch(64), ch(64), 3)
         self.head = nn.Conv2d(ch(64), len(obj_ids) * n_keypoints, 1)
         nn.init.zeros_(self.head.bias)
-        self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-        # obj_id -> head block, as a lookup table (ids are small non-negative ints in BOP).
-        table = torch.full((max(obj_ids) + 1,), -1, dtype=torch.long)
-        table[torch.tensor(obj_ids)] = torch.arange(len(obj_ids))
-        self.register_buffer("_block_of_id", table, persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.object_index = ObjectIndex(obj_ids)
 
     def head_blocks(self, obj_ids) -> torch.Tensor:
         """The head block index of each object id; a ``ValueError`` names unknown ids.
@@ -216,22 +252,13 @@ class KeypointUNet(nn.Module):
             >>> KeypointUNet([3, 7], n_keypoints=2, width=0.25).head_blocks([7, 3, 7])
             tensor([1, 0, 1])
         """
-        ids = as_tensor(obj_ids, "obj_ids").to(device=self._block_of_id.device)
-        if ids.is_floating_point() or ids.dtype == torch.bool:
-            raise ValueError(f"obj_ids: must be integers, got dtype {ids.dtype}")
-        ids = ids.long()
-        known = (ids >= 0) & (ids < self._block_of_id.numel())
-        blocks = torch.where(known, self._block_of_id[ids.clamp(0, self._block_of_id.numel() - 1)], -1)
-        if bool((blocks < 0).any()):
-            bad = sorted({int(i) for i in ids[blocks < 0].tolist()})
-            raise ValueError(f"obj_ids: unknown object ids {bad}; this model serves {list(self.obj_ids)}")
-        return blocks
+        return self.object_index(obj_ids)
 
     def forward(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
         check_shape(images, (None, 3, None, None), "images")
         B, _, H, W = images.shape
-        if H != W or H % _STRIDE != 0:
-            raise ShapeError(f"images: crops must be square with a side that is a multiple of {_STRIDE}, "
+        if H != W or H % STRIDE != 0:
+            raise ShapeError(f"images: crops must be square with a side that is a multiple of {STRIDE}, "
                              f"got {H} x {W}")
         blocks = self.head_blocks(obj_ids).reshape(-1)
         if blocks.numel() == 1 and B != 1:

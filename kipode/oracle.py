@@ -7,6 +7,9 @@ method could do with perfect heatmaps, these stand in for the network:
   exactly the training target (:func:`kipode.data.crops.gaussian_log_heatmaps`) in log form;
 * :func:`symmetric_oracle_log_heatmaps`: a network honest about an object's symmetries, the equal
   mixture over the symmetries of the Gaussians at the moved keypoints (the paper's Fig. 1);
+* :func:`symmetric_oracle_distribution`: the exact rotation distribution behind those heatmaps,
+  the mixture over the symmetries of the products of their Gaussians (Eq. 4 is exact within each
+  symmetric pose, not across them), to score approximations against on the same grid;
 * :func:`symmetry_mixtures`: the symmetries the command line's symmetric oracle mixes over;
 * the *pose-uncertain* oracle, an exact answer in 3-D: :class:`TangentGaussian` is a rotation law
   known exactly (a Gaussian of ``deg`` degrees in the tangent space at a centre),
@@ -48,6 +51,7 @@ from kipode.data.crops import gaussian_log_heatmaps
 from kipode.so3 import check_recursion, geodesic_distance, grid_size, healpix_grid, rotvec_to_rotmat
 
 __all__ = ["centred_cases", "oracle_log_heatmaps", "symmetric_oracle_log_heatmaps", "symmetry_mixtures",
+           "symmetric_oracle_distribution",
            "ORACLE_TURNS", "TangentGaussian", "pose_uncertainty", "pose_uncertain_log_heatmaps",
            "pose_uncertain_oracle", "MAX_POSE_NOISE_DEG"]
 
@@ -169,6 +173,145 @@ def symmetry_mixtures(objects, n_continuous: int = ORACLE_TURNS) -> dict[int, to
     """
     out = {o.obj_id: o.symmetries(n_continuous) for o in objects}
     return {i: S for i, S in out.items() if S.shape[0] > 1}
+
+
+def _cells_near(recursion: int, centres: torch.Tensor, reach: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pairs ``(cell, centre)``: cells of the grid at ``recursion`` within ``reach`` radians of a centre.
+
+    Level by level from recursion 0: a cell is searched further while it lies within
+    ``reach + 2 * spacing`` of a centre, since each of its descendants lies within two of its
+    level's spacings of it (a child within one spacing of its parent, :func:`kipode.so3.grid_spacing`,
+    and the spacings halve). Returns two ``(P,)`` int64 tensors: cell indices and centre indices.
+    """
+    from kipode.so3 import children, grid_rotations, grid_spacing
+
+    cand = torch.arange(grid_size(0))
+    for s in range(recursion + 1):
+        G = grid_rotations(s, cand, dtype=torch.float64)
+        margin = 0.0 if s == recursion else 2.0 * grid_spacing(s)
+        hits = []
+        for start in range(0, len(cand), 4096):  # (4096, C) angles at a time
+            d = geodesic_distance(G[start:start + 4096, None], centres[None])
+            hits.append((d <= reach + margin).nonzero() + torch.tensor([start, 0]))
+        hit = torch.cat(hits) if hits else torch.zeros(0, 2, dtype=torch.int64)
+        if s == recursion:
+            return cand[hit[:, 0]], hit[:, 1]
+        cand = children(torch.unique(cand[hit[:, 0]])).reshape(-1)
+    raise AssertionError("unreachable")  # the loop returns at s == recursion
+
+
+def symmetric_oracle_distribution(keypoints, R, t, K, symmetries, size: int, recursion: int, *,
+                                  sigma: float = 1.0, centre=None, t_est=None, translation_steps: int = 11,
+                                  translation_extent: float = 0.010, reach_deg: float = 12.0):
+    """The exact rotation distribution behind :func:`symmetric_oracle_log_heatmaps`, on the HEALPix grid.
+
+    The symmetric oracle's heatmaps are the marginals of a known joint: with probability
+    ``1/|S|`` the image shows the pose ``R S``, and then each keypoint lies at its projection
+    moved by ``S`` with its own independent Gaussian error. By Eq. 3 a pose is as likely as this
+    joint at its projected keypoints, so the exact answer is the mixture over the symmetries of
+    the products of the Gaussians (Eq. 4 holds *within* each component, not across them):
+
+    ``p(R, t | I) ∝ (1/|S|) sum_S prod_i N_S,i(k_theta,i)``,
+
+    with ``N_S,i`` component ``S``'s Gaussian heatmap of keypoint ``i`` (:func:`oracle_log_heatmaps`),
+    read as the engine reads any heatmap (bilinear in the logs, the same out-of-crop floor),
+    marginalised over the same translation grid and normalised as
+    :func:`kipode.distribution.rotation_distribution` normalises: it is what the engine would give
+    for these heatmaps if it knew their joint, so approximations can be scored against it on the
+    same grid (``kipode.distribution.kl_divergence(exact, approximation)``). Like every density read
+    at the grid's cell centres, it is as coarse as the grid: a peak narrower than a cell is sampled
+    at one point of its flank.
+
+    The scheme. Component ``S``'s product falls off fast away from the rotation ``R S`` (a few
+    degrees for 1 px Gaussians on a 64 px crop), so it is evaluated only at the cells within
+    ``reach_deg`` of ``R S`` (found level by level down the hierarchy; at least three grid spacings),
+    with the engine's Eq. 4 (:func:`kipode.likelihood.grid_log_likelihood`, ``"independent"``) on
+    its own heatmaps; the components are summed per cell in log space. Cells beyond every
+    component's reach get zero mass. A warning says when the reach looks too short, the components
+    holding more than 1e-4 of the mass in the outer grid spacing of their reach: raise ``reach_deg``.
+
+    Args:
+        keypoints, R, t, K, symmetries, size, sigma, centre: as for :func:`symmetric_oracle_log_heatmaps`
+            (``(N, 3)`` metres, ``(3, 3)``, ``(3,)`` metres, ``(3, 3)``, ``(S, 3, 3)``, pixels,
+            pixels, ``(3,)`` metres).
+        recursion: the HEALPix recursion of the grid (``72 * 8**s`` cells).
+        t_est: ``(3,)`` the translation grid's centre, metres (default ``t``: the true position,
+            as the paper's pictures use).
+        translation_steps, translation_extent: the translation grid, as for
+            :func:`kipode.distribution.rotation_distribution` (11 x 11 over 10 mm).
+        reach_deg: how far from each ``R S`` its component is evaluated, degrees, in ``(0, 180]``.
+
+    Returns:
+        A :class:`kipode.distribution.RotationDistribution` on ``healpix_grid(recursion)`` in the
+        dtype of ``keypoints`` (float32 for integer input).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 15.5], [0, 100.0, 15.5], [0, 0, 1]], dtype=torch.float64)
+        >>> half_turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+        >>> S = torch.stack([torch.eye(3, dtype=torch.float64), half_turn])
+        >>> kp = torch.tensor([[0.03, 0.0, 0.0], [0.0, 0.02, 0.01], [0.01, 0.0, 0.03]], dtype=torch.float64)
+        >>> d = symmetric_oracle_distribution(kp, torch.eye(3), torch.tensor([0.0, 0, 0.5]), K, S, 32, 2,
+        ...                                   reach_deg=180)  # 3 keypoints: wide components, every cell
+        >>> [round(float(d.mass[geodesic_distance(d.grid, X) < 0.6].sum()), 2) for X in S]  # near R, R S
+        [0.48, 0.48]
+    """
+    import warnings
+
+    from kipode.distribution import RotationDistribution
+    from kipode.likelihood import grid_log_likelihood
+    from kipode.so3 import grid_rotations, grid_spacing
+
+    kp = as_tensor(keypoints, "keypoints")
+    if not kp.is_floating_point():
+        kp = kp.to(torch.get_default_dtype())
+    check_shape(kp, (None, 3), "keypoints")
+    check_finite(kp, "keypoints")
+    Rm = as_tensor(R, "R", dtype=kp.dtype)
+    check_shape(Rm, (3, 3), "R")
+    tv = as_tensor(t, "t", dtype=kp.dtype)
+    check_shape(tv, (3,), "t")
+    S = as_tensor(symmetries, "symmetries", dtype=kp.dtype)
+    check_shape(S, (None, 3, 3), "symmetries")
+    if S.shape[0] == 0:
+        raise ValueError("symmetries: empty; pass at least the identity")
+    c = kp.new_zeros(3) if centre is None else as_tensor(centre, "centre", dtype=kp.dtype)
+    check_shape(c, (3,), "centre")
+    t0 = tv if t_est is None else as_tensor(t_est, "t_est", dtype=kp.dtype)
+    check_shape(t0, (3,), "t_est")
+    s = check_recursion(recursion)
+    if isinstance(reach_deg, bool) or not isinstance(reach_deg, (int, float, np.integer, np.floating)) or not (
+            math.isfinite(reach_deg) and 0 < reach_deg <= 180):
+        raise ValueError(f"reach_deg: must be a number of degrees in (0, 180], got {reach_deg!r}")
+    # at least three spacings: the nearest cells of each R S are in (one spacing), and the edge checked
+    # below, the outer spacing, lies well away from the component's centre on a coarse grid
+    reach = max(math.radians(reach_deg), 3.0 * grid_spacing(s))
+
+    moved = (kp - c) @ S.transpose(-1, -2) + c  # (S, N, 3): S (K_i - c) + c
+    log_h = oracle_log_heatmaps(project(transform_points(Rm, tv, moved), K), size, sigma)  # (S, N, r, r)
+    modes = Rm.to(torch.float64) @ S.to(torch.float64)  # (S, 3, 3): the rotation of each component
+    cells, comp = _cells_near(s, modes, reach)  # (P,) pairs within reach
+    ll = torch.empty(len(cells), dtype=torch.float64)
+    edge = torch.zeros(len(cells), dtype=torch.bool)  # the pairs at the edge of their component's reach
+    for j in range(S.shape[0]):
+        sel = (comp == j).nonzero().squeeze(-1)
+        G = grid_rotations(s, cells[sel], dtype=kp.dtype)  # (P_j, 3, 3)
+        ll[sel] = grid_log_likelihood(log_h[j], kp, G, t0, K, translation_steps, translation_extent,
+                                      "independent").to(torch.float64)  # (P_j,): Eq. 4 within component j
+        edge[sel] = geodesic_distance(G.to(torch.float64), modes[j]) > reach - grid_spacing(s)
+    # log sum over the components of each cell
+    uniq, inv = torch.unique(cells, return_inverse=True)
+    top = torch.full((len(uniq),), -math.inf, dtype=torch.float64).scatter_reduce(0, inv, ll, "amax")
+    mix = top + torch.zeros(len(uniq), dtype=torch.float64).index_add_(0, inv, (ll - top[inv]).exp()).log()
+    # Too short a reach: the components still hold mass at the edge of their reach (the outer spacing),
+    # so they would hold some beyond it too.
+    at_edge = float(torch.logsumexp(ll[edge], 0) - torch.logsumexp(mix, 0)) if bool(edge.any()) else -math.inf
+    if at_edge > math.log(1e-4):
+        warnings.warn(f"reach_deg: {reach_deg:g} degrees looks too short: the components hold "
+                      f"{math.exp(at_edge):.1e} of the mass in the outer grid spacing of their reach; raise "
+                      "reach_deg", stacklevel=2)
+    log_density = torch.full((grid_size(s),), -math.inf, dtype=torch.float64)
+    log_density[uniq] = mix - math.log(S.shape[0])  # the mixture's 1/|S|
+    return RotationDistribution.from_log_density(s, log_density.to(kp.dtype))
 
 
 # ----------------------------------------------------------------------------- the pose-uncertain oracle

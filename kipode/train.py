@@ -12,7 +12,12 @@ The scheme:
   Eq. 7 (:func:`kipode.model.heatmap_loss`), AdamW, a linear warm-up then a cosine decay of the
   learning rate over all steps.
 * Order: epoch ``e`` visits the crops in a permutation drawn from a generator seeded with
-  ``(seed, e)``, so a resumed run sees exactly the batches the uninterrupted run would have.
+  ``(seed, e)``, so a resumed run sees exactly the batches the uninterrupted run would have
+  (:mod:`kipode.data.loading`, also with ``workers`` DataLoader processes: items are seeded).
+* Processes: under ``torchrun --nproc_per_node=K`` the network is wrapped in
+  ``DistributedDataParallel`` (:mod:`kipode.distributed`); ``batch_size`` stays the global batch,
+  each process taking ``batch_size / K`` crops of it; rank 0 alone logs (the loss averaged over
+  the processes), validates and writes the files. Batch-norm statistics are per process.
 * Validation: every ``val_every`` steps and at each epoch's end, the paper's metric through the
   evaluation protocol (:func:`kipode.evaluate.evaluate_cases`: meanLL of the true rotation at
   its nearest HEALPix cell) on a small fixed set of crops, per object and averaged over objects.
@@ -24,10 +29,11 @@ The scheme:
 * Records: ``<out>/history.json`` and ``<out>/loss_curve.png`` (:func:`kipode.viz.plot_history`:
   training loss and validation meanLL against the step), training and inference images per second.
 * Precision (``precision``): ``"auto"`` is float16 autocast with a gradient scaler on CUDA and
-  float32 elsewhere; ``"bf16"`` is bfloat16 autocast (no scaler: bfloat16 has float32's range),
-  about twice as fast as float32 on CPUs with AMX or AVX512-BF16 units; ``"fp32"`` turns mixed
-  precision off. The weights, the optimizer and the log-softmax of the heatmaps stay float32.
-  On the CPU the network runs in the channels-last memory layout (oneDNN's fast path).
+  float32 elsewhere; ``"fp16"`` is the same float16 path, asked for explicitly (CUDA only);
+  ``"bf16"`` is bfloat16 autocast (no scaler: bfloat16 has float32's range), about twice as fast
+  as float32 on CPUs with AMX or AVX512-BF16 units; ``"fp32"`` turns mixed precision off. The
+  weights, the optimizer and the log-softmax of the heatmaps stay float32. On the CPU the network
+  runs in the channels-last memory layout (oneDNN's fast path).
 
 The synthetic data's seeds (``TRAIN_SEED_OFFSET``, ``VAL_SEED_OFFSET``) are those of
 :mod:`kipode.data.training_set`.
@@ -38,19 +44,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import random
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import Dataset
 
-from kipode._env import quick_mode
+from kipode import distributed
 from kipode._io import atomic_write_text
+from kipode._rng import rng_state, seed_everything, set_rng_state
+from kipode.baselines import ipdf
 from kipode.checkpoint import (
     check_same_network,
     export_model,
@@ -62,6 +68,7 @@ from kipode.checkpoint import (
 )
 from kipode.config import TrainConfig, quick_config
 from kipode.data.crops import target_entropy
+from kipode.data.loading import EpochSampler, make_loader
 from kipode.data.training_set import TRAIN_SEED_OFFSET, VAL_SEED_OFFSET, make_datasets
 from kipode.model import KeypointUNet, heatmap_loss, load_imagenet_weights, predict_log_heatmaps
 
@@ -80,20 +87,6 @@ __all__ = [
 # ----------------------------------------------------------------------------- helpers
 
 
-class _EpochSampler(Sampler):
-    """Indices of one epoch: a seeded permutation, starting at ``start`` (for resuming mid-epoch)."""
-
-    def __init__(self, n: int, seed: int, epoch: int, start: int = 0):
-        g = torch.Generator().manual_seed(int(seed) * 1_000_003 + int(epoch))
-        self.order = torch.randperm(n, generator=g)[start:].tolist()
-
-    def __iter__(self):
-        return iter(self.order)
-
-    def __len__(self) -> int:
-        return len(self.order)
-
-
 def _lr_factor(step: int, total: int, warmup: int) -> float:
     """Linear warm-up to 1, then cosine decay to 0.02 at ``total``."""
     if step < warmup:
@@ -102,55 +95,20 @@ def _lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * p))
 
 
-def _rng_state() -> dict:
-    np_state = np.random.get_state()  # noqa: NPY002 - the legacy global RNG, saved for resuming
-    return {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]),
-            "python_version": random.getstate()[0], "python_gauss": random.getstate()[2],
-            "numpy": torch.from_numpy(np.asarray(np_state[1]).astype(np.int64)),
-            "numpy_pos": int(np_state[2]), "numpy_has_gauss": int(np_state[3]),
-            "numpy_gauss": float(np_state[4])}
-
-
-def _set_rng_state(s: dict) -> None:
-    torch.set_rng_state(s["torch"])
-    random.setstate((s["python_version"], tuple(s["python"]), s["python_gauss"]))
-    np_state = ("MT19937", s["numpy"].numpy().astype(np.uint32), s["numpy_pos"], s["numpy_has_gauss"],
-                s["numpy_gauss"])
-    np.random.set_state(np_state)  # noqa: NPY002 - the legacy global RNG, restored for resuming
-
-
-def _seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002 - code that still uses the global RNG
-    torch.manual_seed(seed)
-
-
-def _collate(items: list[dict]) -> dict:
-    out = {}
-    for k in items[0]:
-        vals = [it[k] for it in items]
-        if isinstance(vals[0], torch.Tensor):
-            out[k] = torch.stack(vals)
-        elif isinstance(vals[0], np.ndarray):
-            out[k] = torch.from_numpy(np.stack(vals))
-        elif isinstance(vals[0], (int, float, np.integer, np.floating)):
-            out[k] = torch.tensor(vals)
-        else:
-            out[k] = vals
-    return out
-
-
 def _resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device: {name!r} asked for, but torch.cuda.is_available() is False")
     if name == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
         raise ValueError("device: 'mps' asked for, but torch.backends.mps.is_available() is False")
-    return torch.device(name)
+    return distributed.local_device(torch.device(name))  # under torchrun: cuda -> cuda:LOCAL_RANK
 
 
 def _precision(device: torch.device, precision: str) -> tuple[bool, torch.dtype | None]:
     """``(use_scaler, autocast_dtype)`` of a precision setting on a device (``None``: float32)."""
-    use_amp = device.type == "cuda" and precision == "auto"  # float16 needs the gradient scaler
+    if precision == "fp16" and device.type != "cuda":
+        raise ValueError(f"precision: 'fp16' (float16 autocast with a gradient scaler) needs CUDA; on "
+                         f"{device.type} use 'bf16' or 'fp32'")
+    use_amp = device.type == "cuda" and precision in ("auto", "fp16")  # float16 needs the gradient scaler
     if precision == "bf16":
         return use_amp, torch.bfloat16
     return use_amp, torch.float16 if use_amp else None
@@ -182,6 +140,9 @@ class TrainState:
         epoch: completed passes over the training set.
         step_in_epoch: steps done in the current epoch.
         history: the run's record (see :func:`fit`).
+        net: what the step runs the batch through when it is not ``model`` itself: under torchrun
+            the ``DistributedDataParallel`` wrapper of ``model`` (:func:`kipode.distributed.wrap`);
+            ``None`` in a single process.
     """
 
     model: KeypointUNet
@@ -194,6 +155,7 @@ class TrainState:
     epoch: int = 0
     step_in_epoch: int = 0
     history: dict = field(default_factory=dict)
+    net: torch.nn.Module | None = None
 
     @classmethod
     def start(cls, model: KeypointUNet, *, lr: float, weight_decay: float, total_steps: int,
@@ -225,7 +187,7 @@ class TrainState:
         """
         training = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                     "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
-                    "rng": _rng_state(), "step": self.step, "epoch": self.epoch,
+                    "rng": rng_state(), "step": self.step, "epoch": self.epoch,
                     "step_in_epoch": self.step_in_epoch, "total_steps": self.total_steps}
         return save_checkpoint(path, self.model, meta, training=training)
 
@@ -255,15 +217,22 @@ class TrainState:
         self.scheduler.load_state_dict(tr["scheduler"])
         if tr.get("scaler") and self.scaler.is_enabled():
             self.scaler.load_state_dict(tr["scaler"])
-        _set_rng_state(tr["rng"])
+        set_rng_state(tr["rng"])
         self.step, self.epoch = int(tr["step"]), int(tr["epoch"])
         self.step_in_epoch = int(tr["step_in_epoch"])
         self.history = meta.get("history", self.history)
 
 
+def method_of(model: torch.nn.Module) -> str:
+    """``"kipode"`` or ``"ipdf"``: the method of a network (or of the one a DDP wrapper holds)."""
+    return getattr(getattr(model, "module", model), "method", "kipode")
+
+
 def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype | None = None,
-               memory_format: torch.memory_format = torch.contiguous_format) -> float:
-    """One optimisation step on one batch: the loss of Eq. 7, backward, AdamW, the schedule.
+               memory_format: torch.memory_format = torch.contiguous_format,
+               ipdf_queries_recursion: int = 2) -> float:
+    """One optimisation step on one batch: the loss of Eq. 7 (IPDF: its query loss), backward,
+    AdamW, the schedule.
 
     The model runs in the mode it is in (:func:`fit` keeps it in training mode); ``state.step``
     and ``state.step_in_epoch`` advance by one (ending an epoch is the caller's).
@@ -275,6 +244,8 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
         autocast_dtype: run the network under ``torch.autocast`` in this dtype (``torch.float16``
             or ``torch.bfloat16``); ``None``: float32.
         memory_format: the images' memory layout (``torch.channels_last`` on the CPU).
+        ipdf_queries_recursion: for an IPDF network, the level of the step's query grid
+            (:func:`kipode.baselines.ipdf.batch_loss`; the batch then needs ``"K"`` and ``"R"``).
 
     Returns:
         The batch's loss in nats (before the step).
@@ -282,16 +253,19 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
     Raises:
         FloatingPointError: the loss is NaN or infinite.
     """
-    model, opt, scaler = state.model, state.optimizer, state.scaler
+    model, opt, scaler = state.model if state.net is None else state.net, state.optimizer, state.scaler
     device = next(model.parameters()).device
     images = batch["image"].to(device, non_blocking=True).float()
     images = images.contiguous(memory_format=memory_format)  # (B, 3, r, r)
-    target = batch["target"].to(device, non_blocking=True).float()  # (B, N, r, r)
-    obj_ids = batch["obj_id"].to(device)
     with torch.autocast(device_type=device.type, dtype=autocast_dtype or torch.float16,
                         enabled=autocast_dtype is not None):
-        log_h = model(images, obj_ids)
-    loss = heatmap_loss(log_h, target)  # the log-softmax inside runs in float32
+        if method_of(model) == "ipdf":
+            loss = ipdf.batch_loss(model, images, batch, queries_recursion=ipdf_queries_recursion)
+        else:
+            log_h = model(images, batch["obj_id"].to(device))
+    if method_of(model) != "ipdf":
+        target = batch["target"].to(device, non_blocking=True).float()  # (B, N, r, r)
+        loss = heatmap_loss(log_h, target)  # the log-softmax inside runs in float32
     if not torch.isfinite(loss):
         raise FloatingPointError(f"loss became {float(loss)} at step {state.step}; lower --lr")
     opt.zero_grad(set_to_none=True)
@@ -312,10 +286,11 @@ def validate(model: KeypointUNet, items: Sequence[dict], keypoints: dict, *, rec
     """The paper's metric on a few crops: meanLL per object and averaged over objects.
 
     The crops' heatmaps come from ``model``; the metric from the evaluation protocol
-    (:func:`kipode.evaluate.evaluate_cases`, the grid computed densely at every recursion).
+    (:func:`kipode.evaluate.evaluate_cases`, the grid computed densely at every recursion). An IPDF
+    network's distributions come from :func:`kipode.baselines.ipdf.evaluate_ipdf`.
 
     Args:
-        model: the network.
+        model: the network (a ``KeypointUNet`` or an IPDF network).
         items: crop dicts with ``"image"`` ``(3, r, r)``, ``"obj_id"``, ``"K"`` ``(3, 3)``, ``"R"``
             ``(3, 3)``, ``"t_est"`` ``(3,)`` metres and optionally ``"t"`` (the log-likelihood only
             reads ``R`` and ``t_est``).
@@ -336,6 +311,13 @@ def validate(model: KeypointUNet, items: Sequence[dict], keypoints: dict, *, rec
         raise ValueError("items: the validation set is empty")
     names = names or {}
     t0 = time.perf_counter()
+    if method_of(model) == "ipdf":  # IPDF's own density on the same grid, scored the same way
+        was_training = model.training
+        result = ipdf.evaluate_ipdf(model, items, recursion=recursion, names=names, progress=False)
+        model.train(was_training)
+        seconds = time.perf_counter() - t0
+        return {"mean_ll": float(result.mean_ll), "objects": result.per_object_mean_ll(), "n": len(items),
+                "seconds": seconds, "infer_images_per_s": len(items) / max(seconds, 1e-9)}
     images = torch.stack([torch.as_tensor(it["image"]) for it in items])
     ids = torch.tensor([int(it["obj_id"]) for it in items])
     log_h = predict_log_heatmaps(model, images, ids).cpu()  # (B, N, r, r)
@@ -365,6 +347,7 @@ class _Run:
     log: Callable[[str], None]
     started: float  # time.monotonic() when this process started training
     seconds_before: float  # training seconds of the run before a resume
+    main: bool = True  # this process writes the files and validates (rank 0 under torchrun)
 
     def meta(self, state: TrainState, **extra) -> dict:
         return model_metadata(state.model, self.keypoints, crop_size=self.config.crop_size, names=self.names,
@@ -377,11 +360,15 @@ class _Run:
 
 
 def _write_last(state: TrainState, run: _Run) -> None:
+    if not run.main:
+        return
     state.save(run.out / "last.pt", run.meta(state))
     atomic_write_text(run.out / "history.json", json.dumps(state.history, indent=1))
 
 
 def _write_model(state: TrainState, run: _Run, *, final: bool = False, plot: bool = True) -> None:
+    if not run.main:
+        return
     save_checkpoint(run.out / "model.pt", state.model, run.meta(state, final=final))
     if plot and run.config.plot:
         from kipode.viz import plot_history
@@ -390,7 +377,7 @@ def _write_model(state: TrainState, run: _Run, *, final: bool = False, plot: boo
 
 
 def _run_validation(state: TrainState, run: _Run) -> None:
-    if not run.val_items:
+    if not run.val_items or not run.main:
         return
     try:
         res = validate(state.model, run.val_items, run.keypoints, recursion=run.config.val_recursion,
@@ -422,22 +409,22 @@ def _train_epochs(state: TrainState, run: _Run, train_set: Dataset, bar, **step_
     last_ckpt = last_plot = time.monotonic()
     imgs_timed, time_timed = 0, 0.0
     running, running_n = 0.0, 0
+    ctx = distributed.context()  # this process's slice of every global batch (all of it alone)
+    sampler = EpochSampler(len(train_set), config.seed, batch_size=config.batch_size, rank=ctx.rank,
+                           world=ctx.world)
+    loader = make_loader(train_set, sampler, workers=config.workers, seed=config.seed,
+                         pin_memory=next(state.model.parameters()).device.type == "cuda")
     while state.step < state.total_steps:
-        if hasattr(train_set, "set_epoch"):
-            train_set.set_epoch(state.epoch)
-        sampler = _EpochSampler(len(train_set), config.seed, state.epoch,
-                                start=state.step_in_epoch * config.batch_size)
-        loader = DataLoader(train_set, batch_size=config.batch_size, sampler=sampler, drop_last=True,
-                            num_workers=config.workers, collate_fn=_collate, persistent_workers=False)
+        sampler.set_epoch(state.epoch, state.step_in_epoch)
         t_batch = time.perf_counter()
         for batch in loader:
             running += train_step(state, batch, **step_options)
             running_n += 1
-            imgs_timed += batch["image"].shape[0]
+            imgs_timed += batch["image"].shape[0] * ctx.world
             time_timed += time.perf_counter() - t_batch
             bar.update(1)
             if state.step % config.log_every == 0 or state.step == state.total_steps:
-                _log_train(state, run, bar, loss=running / running_n,
+                _log_train(state, run, bar, loss=distributed.mean(running / running_n),  # over processes
                            images_per_s=imgs_timed / max(time_timed, 1e-9))
                 running, running_n = 0.0, 0
             epoch_done = state.step_in_epoch >= state.steps_per_epoch
@@ -485,7 +472,8 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     config.check()
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    log = log or (lambda s: tqdm.write(s, file=sys.stderr))
+    ctx = distributed.setup(config.device)  # torchrun's K processes, or rank 0 of 1 without it
+    log = (log or (lambda s: tqdm.write(s, file=sys.stderr))) if ctx.main else (lambda s: None)
     device = _resolve_device(config.device)
     use_scaler, autocast_dtype = _precision(device, config.precision)
     # NHWC is oneDNN's native layout for convolutions: ~20 % faster training on the CPU, same maths.
@@ -500,7 +488,8 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
         total_steps = min(total_steps, config.max_steps)
     history = {"train": [], "val": [], "val_recursion": config.val_recursion,
                # Entropy of the discretised 2-D Gaussian targets, summed over the keypoints.
-               "entropy_floor": target_entropy(float(config.sigma), model.n_keypoints),
+               "entropy_floor": target_entropy(float(config.sigma), model.n_keypoints)
+               if method_of(model) == "kipode" else None,
                "train_images_per_s": None, "infer_images_per_s": None, "seconds": 0.0}
     state = TrainState.start(model, lr=config.lr, weight_decay=config.weight_decay, total_steps=total_steps,
                              steps_per_epoch=steps_per_epoch, use_scaler=use_scaler, history=history)
@@ -513,26 +502,31 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
         log(f"--resume: no checkpoint at {last_path} yet, starting afresh")
     run = _Run(config, out, keypoints, names or {}, val_items or [],
                json.loads(json.dumps(dataclasses.asdict(config), default=str)), log,
-               started=time.monotonic(), seconds_before=float(state.history.get("seconds", 0.0)))
+               started=time.monotonic(), seconds_before=float(state.history.get("seconds", 0.0)),
+               main=ctx.main)
 
     if state.step >= total_steps:
         log(f"nothing to do: the run is complete at step {state.step} of {total_steps}")
         state.history["step"], state.history["epoch"] = state.step, state.epoch_progress
         _write_model(state, run, final=True)
+        distributed.barrier()
         return state.history
 
     model.train()
+    state.net = distributed.wrap(model, device)  # under torchrun: DDP, gradients averaged over processes
     bar = tqdm(total=total_steps, initial=state.step, desc="train", unit="step", dynamic_ncols=True,
                mininterval=1.0 if sys.stderr.isatty() else 60.0, file=sys.stderr,
-               disable=not config.progress)
+               disable=not config.progress or not ctx.main)
     try:
-        _train_epochs(state, run, train_set, bar, autocast_dtype=autocast_dtype, memory_format=memory_format)
+        _train_epochs(state, run, train_set, bar, autocast_dtype=autocast_dtype, memory_format=memory_format,
+                      ipdf_queries_recursion=config.ipdf_queries_recursion)
     finally:
         bar.close()
     state.history["seconds"] = run.seconds()
     state.history["step"], state.history["epoch"] = state.step, state.epoch_progress
     _write_last(state, run)
     _write_model(state, run, final=True)
+    distributed.barrier()  # the others read what rank 0 wrote (a recipe's next stage starts from it)
     log(f"done: {state.step} steps in {state.history['seconds'] / 60:.1f} min; "
         f"{state.history['train_images_per_s']:.1f} training img/s; checkpoints in {out}")
     return state.history
@@ -541,26 +535,32 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
 def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict:
     """Make the datasets and the network ``config`` describes and train it (``python -m kipode train``).
 
+    ``config`` is taken as it is: quick mode's settings are made by :func:`quick_config` (the command
+    line uses it under ``--quick``, ``KIPODE_QUICK=1`` or ``CI=true``, the options given winning).
+    Under torchrun, rank 0 writes the synthetic data while the others wait.
+
     Returns:
         The history dict of :func:`fit`, plus ``"out"`` (the output folder) and ``"export"``.
     """
     from tqdm.auto import tqdm
 
     config.check()
-    if config.quick or quick_mode():
-        config = dataclasses.replace(quick_config(), **{k: getattr(config, k) for k in
-                                                        ("out", "seed", "device", "resume", "dataset",
-                                                         "plot", "progress", "init", "init_backbone")})
-    log = log or (lambda s: tqdm.write(s, file=sys.stderr))
+    ctx = distributed.setup(config.device)
+    log = (log or (lambda s: tqdm.write(s, file=sys.stderr))) if ctx.main else (lambda s: None)
     if config.threads:
         torch.set_num_threads(config.threads)
-    _seed_everything(config.seed)
+    seed_everything(config.seed)
     t0 = time.perf_counter()
-    train_set, val_items, keypoints, names = make_datasets(config, log=log)
+    with distributed.main_first():  # the synthetic data is written once, by rank 0
+        train_set, val_items, keypoints, names = make_datasets(config, log=log)
     log(f"{len(train_set)} training crops, {len(val_items)} validation crops, objects "
         f"{[names[i] for i in sorted(keypoints)]} ({time.perf_counter() - t0:.1f} s)")
-    _seed_everything(config.seed)
-    model = KeypointUNet(sorted(keypoints), config.n_keypoints, width=config.width)
+    seed_everything(config.seed)
+    if config.method == "ipdf":
+        model = ipdf.IPDF(sorted(keypoints), width=config.width, hidden=config.ipdf_hidden,
+                          layers=config.ipdf_layers, frequencies=config.ipdf_frequencies)
+    else:
+        model = KeypointUNet(sorted(keypoints), config.n_keypoints, width=config.width)
     if config.pretrained:
         load_imagenet_weights(model, config.pretrained)
     if config.init_backbone and not (config.resume and _last_checkpoint(config).is_file()):
@@ -576,7 +576,7 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
             log(f"init: weights from {config.init} (trained {init_meta.get('step', '?')} steps)")
     history = fit(model, train_set, config, keypoints=keypoints, val_items=val_items, names=names, log=log)
     result = dict(history, out=str(config.out), export=None)
-    if config.export:
+    if config.export and ctx.main:
         result["export"] = str(export_model(Path(config.out) / "model.pt", config.export, half=config.half))
         log(f"exported the model to {config.export}")
     return result

@@ -2,7 +2,12 @@
 
 The only module of kipode that imports matplotlib (the core modules never do). Every function
 takes plain tensors or arrays, draws into a new figure (or the axes / figure it is given) and
-returns the :class:`matplotlib.figure.Figure`, at a modest dpi so notebook outputs stay small.
+returns the :class:`matplotlib.figure.Figure`. A new figure takes matplotlib's
+``rcParams["figure.dpi"]`` unless ``dpi`` is given, so a notebook sets its resolution once (the
+lessons use 100 dpi); no text is drawn below 8 points.
+
+Keypoints are named as in the paper, ``k_1 ... k_N``: heatmap channel ``c`` (0-based, as tensors
+index it) holds ``p(k_{c+1} | I)``, and every label drawn here says ``k_{c+1}`` (:func:`keypoint_label`).
 
 The Mollweide picture of a rotation distribution follows IPDF (Murphy et al. 2021) and the
 paper's section 4: a rotation ``R`` is split as ``R = Rz(a) @ Ry(-b) @ Rx(c)``, so that its
@@ -42,11 +47,25 @@ __all__ = [
     "plot_mean_ll",
     "plot_recursion_sweep",
     "plot_history",
+    "plot_stage_history",
     "figure_to_png",
     "plot_annotations",
+    "keypoint_label",
+    "plot_pose_figure",
 ]
 
-DPI = 80
+
+def keypoint_label(channel: int) -> str:
+    """The paper's name of the keypoint of heatmap channel ``channel`` (0-based): ``k_{channel + 1}``.
+
+    TeX without the dollars, for matplotlib's mathtext (``f"${keypoint_label(c)}$"``) or a Markdown
+    formula; the one place the lessons' keypoint naming, ``k_1 ... k_N``, is set.
+
+    Example:
+        >>> keypoint_label(0), keypoint_label(15)
+        ('k_{1}', 'k_{16}')
+    """
+    return f"k_{{{int(channel) + 1}}}"
 
 
 def figure_to_png(fig: Figure, *, dpi: int | None = None, close: bool = True) -> bytes:
@@ -120,9 +139,12 @@ def plot_heatmaps(
     reference_2d=None,
     dynamic_range: float = 12.0,
     fig: Figure | None = None,
-    dpi: int = DPI,
+    dpi: int | None = None,
 ) -> Figure:
     """An image crop beside the log marginal heatmaps of chosen keypoints (the paper's figure 1).
+
+    Each panel is titled ``log p(k_i | I)`` with the paper's 1-based ``i = channel + 1``; one colour
+    bar beside the last panel reads the scale, in nats below each panel's own maximum.
 
     Args:
         image: the crop, ``(3, r, r)`` float in ``[0, 1]`` or ``(r, r, 3)`` (float or uint8).
@@ -132,12 +154,14 @@ def plot_heatmaps(
         channels: which keypoints' heatmaps to show, one panel each.
         reference_2d: a second set of projections ``(N, 2)`` (e.g. the true pose when
             ``keypoints_2d`` is a turned one), marked with small circles. Optional.
-        dynamic_range: nats below each channel's maximum that the colour scale spans.
+        dynamic_range: nats below each channel's maximum that the colour scale spans (the colour
+            bar runs from ``-dynamic_range`` to 0).
         fig: a figure to draw into (cleared first); a new one by default.
-        dpi: resolution of a new figure.
+        dpi: resolution of a new figure (``rcParams["figure.dpi"]`` by default).
 
     Returns:
-        The figure: ``1 + len(channels)`` panels in a row.
+        The figure: ``1 + len(channels)`` panels in a row (``fig.axes``; the colour bar is a child
+        axes of the last panel, so it is not among them).
 
     Example:
         >>> import torch
@@ -180,7 +204,7 @@ def plot_heatmaps(
         ax = axes[k + 1]
         top = float(np.max(logh_np[c]))
         ax.imshow(logh_np[c], cmap="magma", vmin=top - dynamic_range, vmax=top, interpolation="nearest")
-        ax.set_title(f"log p(k{c} | I)", fontsize=9)
+        ax.set_title(rf"$\log p({keypoint_label(c)} \mid I)$", fontsize=9)
         for a in (ax, axes[0]):
             if ref is not None:
                 a.plot(*ref[c], "o", mfc="none", mec="white", ms=7, mew=1.2)
@@ -191,8 +215,17 @@ def plot_heatmaps(
         ax.set_ylim(h - 0.5, -0.5)
         ax.set_xticks([])
         ax.set_yticks([])
-    # Fixed margins (room for the titles); tight_layout would cost a draw on every call.
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.02, top=0.86, wspace=0.04)
+    # One colour bar for all panels: each is scaled to its own maximum, so they share "nats below it".
+    # A child axes of the last panel (outside fig.axes), placed just right of it.
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    cax = axes[-1].inset_axes([1.04, 0.0, 0.06, 1.0])
+    bar = fig.colorbar(ScalarMappable(Normalize(-dynamic_range, 0.0), cmap="magma"), cax=cax)
+    bar.ax.tick_params(labelsize=8)
+    bar.set_label("nats below the peak", fontsize=8)
+    # Fixed margins (room for the titles and the colour bar); tight_layout would cost a draw per call.
+    fig.subplots_adjust(left=0.01, right=1.0 - 0.75 / fig.get_figwidth(), bottom=0.02, top=0.86, wspace=0.04)
     return fig
 
 
@@ -203,7 +236,7 @@ def plot_annotations(
     names: Mapping[int, str] | None = None,
     *,
     ax=None,
-    dpi: int = DPI,
+    dpi: int | None = None,
 ) -> Figure:
     """A full image with its annotated instances: whole and visible boxes, projected keypoints, names.
 
@@ -216,7 +249,7 @@ def plot_annotations(
             as dots; optional.
         names: obj_id -> name for the labels (default ``obj_<id>``).
         ax: axes to draw into (a new figure by default).
-        dpi: resolution of a new figure.
+        dpi: resolution of a new figure (``rcParams["figure.dpi"]`` by default).
 
     Returns:
         The figure.
@@ -243,7 +276,7 @@ def plot_annotations(
         if bw > 0:
             ax.add_patch(Rectangle((x - 0.5, y - 0.5), bw, bh, fill=False, ec=c, lw=1.6))
         label = (names or {}).get(int(rec.obj_id), f"obj_{int(rec.obj_id)}")
-        ax.text(x, y - 3, f"{label} {100 * float(rec.visib_fract):.0f}%", color="white", fontsize=7,
+        ax.text(x, y - 3, f"{label} {100 * float(rec.visib_fract):.0f}%", color="white", fontsize=8,
                 bbox={"facecolor": c, "alpha": 0.8, "pad": 1, "lw": 0})
         if keypoints is not None and int(rec.obj_id) in keypoints:
             kp = torch.as_tensor(keypoints[int(rec.obj_id)], dtype=torch.float64)
@@ -265,10 +298,10 @@ def _draw_colorwheel(fig: Figure, rect: Sequence[float]) -> None:
     ax.pcolormesh(theta, radius, tt[:-1, :-1], cmap="hsv", vmin=-np.pi, vmax=np.pi, shading="flat")
     ax.set_yticks([])
     ax.set_xticks([0, np.pi / 2, np.pi, 3 * np.pi / 2])
-    ax.set_xticklabels(["0", "90", "180", "-90"], fontsize=6)
+    ax.set_xticklabels(["0", "90", "180", "-90"], fontsize=8)
     ax.tick_params(pad=-2)
     ax.spines["polar"].set_visible(False)
-    ax.text(0, 0, "tilt", ha="center", va="center", fontsize=7)
+    ax.text(0, 0, "tilt", ha="center", va="center", fontsize=8)
 
 
 def plot_so3_distribution(
@@ -284,7 +317,7 @@ def plot_so3_distribution(
     marker_size: float | None = None,
     show_colorwheel: bool = True,
     title: str | None = None,
-    dpi: int = DPI,
+    dpi: int | None = None,
 ) -> Figure:
     """The Mollweide picture of a rotation distribution, as IPDF and the paper draw it.
 
@@ -308,7 +341,7 @@ def plot_so3_distribution(
             grid size by default.
         show_colorwheel: draw the hue-to-tilt legend.
         title: an axes title. Optional.
-        dpi: resolution of a new figure.
+        dpi: resolution of a new figure (``rcParams["figure.dpi"]`` by default).
 
     Returns:
         The figure.
@@ -376,7 +409,7 @@ def plot_so3_distribution(
         ax.scatter([ql], [qb], s=70, marker="x", c="black", linewidths=1.6)
     ax.grid(True, linewidth=0.4, alpha=0.5)
     ax.set_xticklabels([])
-    ax.tick_params(labelsize=6)
+    ax.tick_params(labelsize=8)
     if title:
         ax.set_title(title, fontsize=9)
     if show_colorwheel:
@@ -394,7 +427,7 @@ def plot_reliability(
     *,
     ax=None,
     title: str | None = "calibration of the credible regions",
-    dpi: int = DPI,
+    dpi: int | None = None,
 ) -> Figure:
     """A reliability diagram: observed coverage of the highest-density regions against their level.
 
@@ -406,7 +439,7 @@ def plot_reliability(
         coverages_by_method: method name -> coverage at each level (same length as ``levels``).
         ax: axes to draw into; a new figure by default.
         title: the axes title (``None`` for none).
-        dpi: resolution of a new figure.
+        dpi: resolution of a new figure (``rcParams["figure.dpi"]`` by default).
 
     Returns:
         The figure.
@@ -436,7 +469,7 @@ def plot_reliability(
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("credible level")
     ax.set_ylabel("coverage (fraction of truths inside)")
-    ax.legend(fontsize=6, loc="upper left")  # the usual levels (0.5+) leave it free
+    ax.legend(fontsize=8, loc="upper left")  # the usual levels (0.5+) leave it free
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
@@ -450,7 +483,7 @@ def plot_mean_ll(
     *,
     ax=None,
     title: str | None = "meanLL per object",
-    dpi: int = DPI,
+    dpi: int | None = None,
 ) -> Figure:
     """A bar chart of meanLL per object beside the uniform baseline and the upper bound.
 
@@ -463,7 +496,7 @@ def plot_mean_ll(
         upper_bound: ``log(M / pi^2)`` of the grid, drawn as a dashed line. Optional.
         ax: axes to draw into; a new figure by default.
         title: the axes title (``None`` for none).
-        dpi: resolution of a new figure.
+        dpi: resolution of a new figure (``rcParams["figure.dpi"]`` by default).
 
     Returns:
         The figure.
@@ -501,7 +534,7 @@ def plot_mean_ll(
     ax.set_xticks(x)
     ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel("meanLL (nats)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=8)
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
@@ -516,7 +549,7 @@ def plot_recursion_sweep(
     uniform: float = LOG_UNIFORM,
     ax=None,
     title: str | None = "meanLL against HEALPix recursion",
-    dpi: int = DPI,
+    dpi: int | None = None,
 ) -> Figure:
     """meanLL against the grid's recursion with the theoretical upper bound (the paper's figure).
 
@@ -527,7 +560,7 @@ def plot_recursion_sweep(
         uniform: the uniform distribution's log-likelihood.
         ax: axes to draw into; a new figure by default.
         title: the axes title (``None`` for none).
-        dpi: resolution of a new figure.
+        dpi: resolution of a new figure (``rcParams["figure.dpi"]`` by default).
 
     Returns:
         The figure; the x tick labels give the recursion and the number of grid cells.
@@ -561,7 +594,7 @@ def plot_recursion_sweep(
     ax.set_xticklabels([f"{r}\n{72 * 8**r}" for r in rs])
     ax.set_xlabel("HEALPix recursion (grid cells)")
     ax.set_ylabel("meanLL (nats)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=8)
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
@@ -617,7 +650,7 @@ def plot_history(history: Mapping, path, *, title: str = "kipode U-Net training"
         for name in va[-1].get("objects", {}):
             ax[1].plot(s, [r["objects"].get(name, np.nan) for r in va], ".-", lw=0.8, alpha=0.7, label=name)
         ax[1].axhline(LOG_UNIFORM, color="k", ls=":", lw=1, label=f"uniform {LOG_UNIFORM:.2f}")
-        ax[1].legend(fontsize=7, ncol=2)
+        ax[1].legend(fontsize=8, ncol=2)
     ax[1].set_xlabel("step")
     ax[1].set_ylabel("meanLL")
     ax[1].set_title(f"validation meanLL (recursion {history.get('val_recursion', '?')})")
@@ -626,3 +659,245 @@ def plot_history(history: Mapping, path, *, title: str = "kipode U-Net training"
     with atomic_path(path) as tmp:
         fig.savefig(tmp)
     return path
+
+
+def plot_stage_history(
+    record: Mapping,
+    *,
+    stages: Sequence[int] | None = None,
+    title: str | None = None,
+    dpi: int | None = None,
+) -> Figure:
+    """A staged training on one axis: loss, validation meanLL and learning rate, stage by stage.
+
+    Three panels above one another, sharing the axis of cumulative steps (training hours along the
+    top): the training loss (Eq. 7, the mean per point of the record) beside each stage's floor,
+    the entropy of its targets, and the uniform heatmaps' ``N log r^2`` when the record holds
+    ``n_keypoints`` and ``crop_size``; the validation meanLL (all objects, and each object faintly)
+    beside the uniform distribution's -2.29 and the grid's bound ``log(M / pi^2)`` at the validation
+    recursion; the learning rate on a log scale. A dashed line marks where each stage begins and
+    its number sits above it; the meanLL line is broken where the number of validation crops
+    (``val_crops`` of a stage, when given) changes, since that is another validation set.
+
+    Args:
+        record: a joined history (:func:`kipode.history.join_histories`; ``data/models/default_stages.json``
+            for the shipped model): ``{"stages": [{"stage", "start_step", "steps", ...}], "train":
+            {"step", "hours", "stage", "loss", "lr"}, "val": {"step", "stage", "mean_ll", "objects"}}``.
+        stages: draw only these stages (e.g. ``(7, 8)`` for the last two); all by default.
+        title: the figure's title (``None`` for none).
+        dpi: resolution of the figure (``rcParams["figure.dpi"]`` by default).
+
+    Returns:
+        The figure: ``fig.axes[:3]`` are the loss, meanLL and learning-rate panels (the top axis of
+        hours is a child of the first).
+
+    Example:
+        >>> rec = {"stages": [{"stage": 1, "start_step": 0, "steps": 4, "entropy_floor": 45.4},
+        ...                   {"stage": 2, "start_step": 4, "steps": 4, "entropy_floor": 6.6}],
+        ...        "train": {"step": [2, 4, 6, 8], "hours": [0.1, 0.2, 0.3, 0.4], "stage": [1, 1, 2, 2],
+        ...                  "loss": [90.0, 80.0, 70.0, 60.0], "lr": [1e-3, 1e-4, 1e-3, 1e-4]},
+        ...        "val": {"step": [4, 8], "stage": [1, 2], "mean_ll": [1.0, 2.0], "objects": {}}}
+        >>> f = plot_stage_history(rec)
+        >>> [ax.get_ylabel() for ax in f.axes[:3]]
+        ['loss, Eq. 7 (nats)', 'validation meanLL (nats)', 'learning rate']
+    """
+    import math
+
+    info = {int(s["stage"]): s for s in record.get("stages", [])}
+    tr, va = record.get("train", {}), record.get("val", {})
+    if not info or not tr.get("step"):
+        raise ValueError("record: expected 'stages' and 'train' records (kipode.history.join_histories)")
+    wanted = sorted(info) if stages is None else sorted({int(s) for s in stages})
+    missing = [s for s in wanted if s not in info]
+    if missing or not wanted:
+        raise ValueError(f"stages: expected some of {sorted(info)}, got {list(stages or [])}")
+    t_stage = np.asarray(tr["stage"])
+    keep = np.isin(t_stage, wanted)
+    step = np.asarray(tr["step"], dtype=float)
+    x0 = float(info[wanted[0]]["start_step"])
+    x1 = float(info[wanted[-1]]["start_step"] + info[wanted[-1]]["steps"])
+
+    fig = plt.figure(figsize=(8.0, 5.6), dpi=dpi)
+    ax_loss, ax_val, ax_lr = fig.subplots(3, 1, sharex=True, gridspec_kw={"height_ratios": [1.2, 1.2, 0.8]})
+    ax_loss.plot(step[keep], np.asarray(tr["loss"], dtype=float)[keep], color="C0", lw=1,
+                 label="training loss")
+    floors = [(info[s]["start_step"], info[s]["start_step"] + info[s]["steps"], info[s].get("entropy_floor"))
+              for s in wanted]
+    for k, (a, b, f) in enumerate(floors):
+        if f is not None:
+            ax_loss.plot([a, b], [f, f], color="k", ls=":", lw=1,
+                         label="floor (the targets' entropy)" if k == 0 else None)
+    top_loss = float(np.nanmax(np.asarray(tr["loss"], dtype=float)[keep]))
+    n_kp, r = record.get("n_keypoints"), record.get("crop_size")
+    u = n_kp * math.log(r**2) if n_kp and r else math.inf
+    if top_loss > 0.8 * u:  # the uniform level, shown where the losses come near it (from random weights)
+        ax_loss.axhline(u, color="C3", ls="--", lw=1, label=f"uniform heatmaps {u:.1f}")
+        top_loss = max(top_loss, u)
+    ax_loss.set_ylim(0.0, 1.12 * top_loss)
+    ax_loss.set_ylabel("loss, Eq. 7 (nats)")
+    ax_loss.legend(fontsize=8, loc="lower center", ncol=3)
+
+    if va.get("step"):
+        v_stage = np.asarray(va["stage"])
+        v_keep = np.isin(v_stage, wanted)
+        v_step = np.asarray(va["step"], dtype=float)
+        crops = np.array([info[int(s)].get("val_crops", -1) for s in v_stage])
+        # A new validation set starts a new segment: NaN between the two breaks the line.
+        cut = np.flatnonzero(v_keep[1:] & v_keep[:-1] & (crops[1:] != crops[:-1])) + 1
+
+        def broken(ys):
+            ys = np.asarray([np.nan if y is None else y for y in ys], dtype=float)
+            xs, ys = v_step[v_keep], ys[v_keep]
+            idx = np.searchsorted(np.flatnonzero(v_keep), cut)
+            return np.insert(xs, idx, np.nan), np.insert(ys, idx, np.nan)
+
+        for name, ys in va.get("objects", {}).items():
+            ax_val.plot(*broken(ys), ".-", lw=0.8, ms=3, alpha=0.6, label=name)
+        ax_val.plot(*broken(va["mean_ll"]), "o-", color="k", lw=1.5, ms=3, label="all objects")
+        ax_val.axhline(LOG_UNIFORM, color="0.4", ls=":", lw=1, label=f"uniform {LOG_UNIFORM:.2f}")
+        rec = {info[s].get("val_recursion") for s in wanted} - {None}
+        if len(rec) == 1:
+            level = int(rec.pop())
+            bound = log_density_bound(level)
+            ax_val.axhline(bound, color="0.4", ls="--", lw=1, label=f"bound, recursion {level}: {bound:.2f}")
+        low = np.nanmin(np.asarray([np.nan if y is None else y for y in va["mean_ll"]], dtype=float)[v_keep])
+        ax_val.set_ylim(min(LOG_UNIFORM, low) - 2.2, None)  # room for the legend below the curves
+        ax_val.legend(fontsize=8, ncol=4, loc="lower center")
+    ax_val.set_ylabel("validation meanLL (nats)")
+
+    ax_lr.plot(step[keep], np.asarray(tr["lr"], dtype=float)[keep], color="C2", lw=1)
+    ax_lr.set_yscale("log")
+    ax_lr.set_ylabel("learning rate")
+    ax_lr.set_xlabel("step, counted on across the stages (dashed: a stage begins; its number at the top)")
+    ax_lr.set_xlim(x0, x1)
+
+    for s in wanted:
+        a = info[s]["start_step"]
+        for ax in (ax_loss, ax_val, ax_lr):
+            if a > x0:
+                ax.axvline(a, color="0.5", ls="--", lw=0.8)
+        ax_loss.text(a + 0.5 * info[s]["steps"], 0.97, str(s), transform=ax_loss.get_xaxis_transform(),
+                     ha="center", va="top", fontsize=9, fontweight="bold")
+    hours = np.concatenate([[0.0], np.asarray(tr["hours"], dtype=float)])
+    steps_h = np.concatenate([[0.0], step])
+    top = ax_loss.secondary_xaxis("top", functions=(lambda x: np.interp(x, steps_h, hours),
+                                                    lambda h: np.interp(h, hours, steps_h)))
+    top.set_xlabel("training hours", fontsize=9)
+    top.tick_params(labelsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_pose_figure(
+    rows: Sequence[Mapping],
+    channels: Sequence[int] = (0, 1, 2),
+    *,
+    dynamic_range: float = 12.0,
+    dpi: int | None = None,
+) -> Figure:
+    """The paper's Figure 1: per row a crop, the log-heatmaps of chosen keypoints and its rotation distribution.
+
+    One row per image, as the paper composes it: the crop, ``log p(k_i | I)`` of each keypoint in
+    ``channels`` (scaled like :func:`plot_heatmaps`: ``dynamic_range`` nats below each panel's own
+    maximum, one colour bar for all), and the Mollweide picture of the rotation distribution
+    (:func:`plot_so3_distribution`, one colour wheel for the figure). Keypoints are named
+    ``k_1 ... k_N`` (:func:`keypoint_label`).
+
+    Args:
+        rows: one mapping per row with ``"image"`` (``(3, r, r)`` or ``(r, r, 3)``), ``"log_heatmaps"``
+            ``(N, r, r)``, ``"rotations"`` ``(M, 3, 3)`` and ``"probabilities"`` ``(M,)`` (a
+            distribution's ``grid`` and ``mass``); optional ``"keypoints_2d"`` ``(N, 2)`` (crop
+            pixels, marked with crosses), ``"rotation_true"`` ``(3, 3)`` (ringed on the map),
+            ``"label"`` (beside the crop) and ``"title"`` (above the map).
+        channels: the keypoints whose heatmaps are drawn, 0-based channel indices.
+        dynamic_range: nats below each heatmap's maximum that its colour scale spans.
+        dpi: resolution (``rcParams["figure.dpi"]`` by default).
+
+    Returns:
+        The figure: per row ``1 + len(channels)`` image axes and one Mollweide axes, then the colour
+        bar and the colour wheel (beside the last row's map).
+
+    Example:
+        >>> import torch
+        >>> logh = torch.log_softmax(torch.randn(4, 16 * 16), -1).reshape(4, 16, 16)
+        >>> R = torch.linalg.qr(torch.randn(50, 3, 3, dtype=torch.float64)).Q
+        >>> R = R * torch.linalg.det(R)[:, None, None]  # proper rotations
+        >>> row = {"image": torch.rand(3, 16, 16), "log_heatmaps": logh, "rotations": R,
+        ...        "probabilities": torch.rand(50), "label": "box"}
+        >>> f = plot_pose_figure([row, row], channels=(0, 3))
+        >>> sum(ax.name == "mollweide" for ax in f.axes), f.axes[1].get_title()
+        (2, '$\\\\log p(k_{1} \\\\mid I)$')
+    """
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    rows = list(rows)
+    if not rows:
+        raise ValueError("rows: empty, give at least one row")
+    channels = list(channels)
+    if not channels:
+        raise ValueError("channels: empty, give at least one keypoint channel")
+    need = ("image", "log_heatmaps", "rotations", "probabilities")
+    for k, row in enumerate(rows):
+        missing = [key for key in need if key not in row]
+        if missing:
+            raise ValueError(f"rows: row {k} lacks {missing}; each row needs {list(need)}")
+    n_col = 1 + len(channels)
+    width = 1.55 * n_col + 0.95 + 3.1 + 0.75
+    fig = plt.figure(figsize=(width, 0.25 + 1.75 * len(rows)), dpi=dpi)
+    # columns: crop, heatmaps, colour bar, a gap (the map's latitude labels), the map, the colour wheel
+    grid = fig.add_gridspec(len(rows), n_col + 4, width_ratios=[1.0] * n_col + [0.07, 0.55, 2.0, 0.48],
+                            left=0.03, right=0.995, bottom=0.02, top=1.0 - 0.3 / fig.get_figheight(),
+                            wspace=0.05, hspace=0.12)
+    colors = plt.get_cmap("tab10")(np.arange(len(channels)) % 10)
+    norm = Normalize(-dynamic_range, 0.0)
+    for k, row in enumerate(rows):
+        img = _as_image(row["image"])
+        logh = as_tensor(row["log_heatmaps"], "log_heatmaps")
+        check_shape(logh, (None, None, None), "log_heatmaps")
+        n, h, w = logh.shape
+        if img.shape[:2] != (h, w):
+            raise ValueError(f"rows: row {k}'s image {img.shape[:2]} differs from its heatmaps' {(h, w)}")
+        bad = [c for c in channels if not (isinstance(c, (int, np.integer)) and 0 <= c < n)]
+        if bad:
+            raise ValueError(f"channels: expected indices in 0..{n - 1}, got {channels}")
+        logh_np = logh.detach().cpu().double().numpy()
+        kp = row.get("keypoints_2d")
+        if kp is not None:
+            kp = as_tensor(kp, "keypoints_2d").double()
+            check_shape(kp, (n, 2), "keypoints_2d")
+            kp = kp.detach().cpu().numpy()
+        axes = [fig.add_subplot(grid[k, j]) for j in range(n_col)]
+        axes[0].imshow(img, interpolation="nearest")
+        if row.get("label"):
+            axes[0].set_ylabel(str(row["label"]), fontsize=9)
+        for j, c in enumerate(channels):
+            ax = axes[j + 1]
+            top = float(np.max(logh_np[c]))
+            ax.imshow(logh_np[c] - top, cmap="magma", norm=norm, interpolation="nearest")
+            if k == 0:
+                ax.set_title(rf"$\log p({keypoint_label(c)} \mid I)$", fontsize=9)
+            if kp is not None:
+                for a in (ax, axes[0]):
+                    a.plot(*kp[c], "+", color=colors[j], ms=8, mew=1.6)
+        if k == 0:
+            axes[0].set_title("crop", fontsize=9)
+        for ax in axes:
+            ax.set_xlim(-0.5, w - 0.5)
+            ax.set_ylim(h - 0.5, -0.5)
+            ax.set_xticks([])
+            ax.set_yticks([])
+        moll = fig.add_subplot(grid[k, n_col + 2], projection="mollweide")
+        plot_so3_distribution(row["rotations"], row["probabilities"], rotation_true=row.get("rotation_true"),
+                              ax=moll, show_colorwheel=False, title=row.get("title"))
+    cax = fig.add_subplot(grid[:, n_col])
+    bar = fig.colorbar(ScalarMappable(norm, cmap="magma"), cax=cax)
+    bar.ax.tick_params(labelsize=8)
+    bar.set_label("nats below each heatmap's peak", fontsize=8)
+    box = grid[len(rows) - 1, n_col + 3].get_position(fig)  # beside the last map
+    side = min(box.width * width, 0.75)  # inches
+    h = side / fig.get_figheight()
+    _draw_colorwheel(fig, [box.x0, box.y0 + 0.5 * (box.height - h), side / width, h])  # centred in the row
+    return fig

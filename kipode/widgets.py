@@ -731,7 +731,8 @@ class PoseExplorer:
 
 def _loglik_html(r: ExplorerResult) -> str:
     """The likelihood text of a view (HTML): the pose's log-likelihood, the log densities, per keypoint."""
-    kp_text = ", ".join(f"k{i}: {float(v):.3f}" for i, v in enumerate(r.per_keypoint))
+    # keypoints named as in the paper and kipode.viz, k_1 ... k_N
+    kp_text = ", ".join(f"k<sub>{i + 1}</sub>: {float(v):.3f}" for i, v in enumerate(r.per_keypoint))
     eq = {"coupled": ", Eq. 6", "independent": ", Eq. 4"}.get(str(r.approx), "")
     return (
         f"<div><b>log-likelihood</b> of the turned pose: <b>{r.log_likelihood:.3f}</b> "
@@ -739,4 +740,4 @@ def _loglik_html(r: ExplorerResult) -> str:
         f"<div>log density ln p(R | I) at its grid cell: {r.log_density:.3f} &nbsp; at the truth: "
         f"{r.log_density_true:.3f} &nbsp; (uniform {r.log_uniform:.3f}, "
         f"upper bound {r.log_density_bound:.3f})</div>"
-        f"<div style='font-size:85%'>per keypoint log p(k_i | I): {kp_text}</div>")
+        f"<div style='font-size:85%'>per keypoint log p(k<sub>i</sub> | I): {kp_text}</div>")

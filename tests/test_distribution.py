@@ -319,3 +319,14 @@ def test_kl_divergence():
     assert kl_divergence(p, RotationDistribution.from_log_density(1, zero)) == math.inf
     with pytest.raises(TypeError, match="p, q"):
         kl_divergence(p, p.log_density)
+    # p with cells of no mass (an exact answer known only near its modes) against another partition:
+    # only p's cells with mass count, each read from q's cell holding it
+    some = p.log_density.clone()
+    some[p.mass < float(p.mass.median())] = -math.inf
+    sparse = RotationDistribution.from_log_density(1, some)
+    coarse_to_fine = refined_rotation_distribution(h, kp, K_CROP, T_OBJ, recursion=1, coarse_recursion=0,
+                                                   keep=20, **SMALL)
+    keep = sparse.mass > 0
+    by_hand = float((sparse.mass[keep] * (sparse.log_density[keep]
+                                          - coarse_to_fine.log_likelihood(sparse.grid[keep]))).sum())
+    assert kl_divergence(sparse, coarse_to_fine) == pytest.approx(by_hand, abs=1e-12)

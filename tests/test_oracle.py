@@ -309,3 +309,99 @@ def test_a_margin_keeps_the_marginals_of_a_tight_crop():
         assert float(w.log_heatmaps.exp()[:, border].sum(-1).max()) > 1e-3  # mass the tight crop had lost
     with pytest.raises(ValueError, match="margin"):
         pose_uncertain_oracle(tight, 10.0, samples=100, margin=-1)
+
+
+# ----------------------------------------------------------------------------- the symmetric oracle's exact answer
+
+
+def _exact_scene(dtype=torch.float64):
+    from kipode.so3 import random_rotations
+    from tests.helpers import object_keypoints
+
+    R = random_rotations(1, generator=torch.Generator().manual_seed(5), dtype=torch.float64)[0]
+    return object_keypoints(16, seed=2).to(dtype), R.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_the_exact_answer_with_one_symmetry_is_eq4_of_the_plain_oracle(dtype):
+    from kipode.camera import project, transform_points
+    from kipode.distribution import rotation_distribution
+    from kipode.oracle import symmetric_oracle_distribution
+    from tests.helpers import K_CROP, T_OBJ
+
+    kp, R = _exact_scene(dtype)
+    identity = torch.eye(3, dtype=dtype)[None]
+    exact = symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, identity, 64, 1, translation_steps=3,
+                                          reach_deg=180)
+    plain = oracle_log_heatmaps(project(transform_points(R, T_OBJ.to(dtype), kp), K_CROP.to(dtype)), 64)
+    eq4 = rotation_distribution(plain, kp, K_CROP, T_OBJ, recursion=1, translation_steps=3, approx="independent")
+    assert exact.log_density.dtype == dtype and exact.recursion == 1
+    torch.testing.assert_close(exact.log_density, eq4.log_density, atol=1e-4 if dtype == torch.float32 else 1e-9,
+                               rtol=0)
+
+
+def test_the_exact_answer_is_the_mixture_of_the_products_and_keeps_both_modes():
+    from kipode.camera import project, transform_points
+    from kipode.distribution import RotationDistribution
+    from kipode.likelihood import grid_log_likelihood
+    from kipode.oracle import symmetric_oracle_distribution
+    from kipode.so3 import geodesic_distance, healpix_grid
+    from tests.helpers import K_CROP, T_OBJ
+
+    kp, R = _exact_scene()
+    S = _turns_about_z(2)
+    exact = symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 2, translation_steps=3, reach_deg=180)
+    # by hand: Eq. 4 on each component's own Gaussians, summed over the components in log space
+    grid = healpix_grid(2, dtype=torch.float64)
+    parts = [grid_log_likelihood(oracle_log_heatmaps(project(transform_points(R, T_OBJ, kp @ Sj.T), K_CROP), 64),
+                                 kp, grid, T_OBJ, K_CROP, 3, 0.010, "independent") for Sj in S]
+    by_hand = RotationDistribution.from_log_density(2, torch.logsumexp(torch.stack(parts), 0))
+    torch.testing.assert_close(exact.log_density, by_hand.log_density, atol=1e-9, rtol=0)
+    # and Eq. 4 on the mixture heatmaps gives the same masses: near each mode its keypoints read the
+    # one component of that mode (far from both, where the masses vanish, each keypoint reads its nearer one)
+    from kipode.distribution import rotation_distribution
+
+    mixed = symmetric_oracle_log_heatmaps(kp, R, T_OBJ, K_CROP, S, 64)
+    eq4 = rotation_distribution(mixed, kp, K_CROP, T_OBJ, recursion=2, translation_steps=3, approx="independent")
+    torch.testing.assert_close(exact.mass, eq4.mass, atol=1e-6, rtol=0)  # (not far from both modes)
+    # all the mass near R or R S (15 degrees), a fair share at each
+    near = [float(exact.mass[geodesic_distance(exact.grid, X) < math.radians(15)].sum()) for X in R @ S]
+    assert sum(near) > 0.999 and min(near) > 0.3
+
+
+def test_the_exact_answer_within_reach_is_the_whole_answer():
+    import warnings
+
+    from kipode.oracle import symmetric_oracle_distribution
+    from tests.helpers import K_CROP, T_OBJ
+
+    kp, R = _exact_scene()
+    S = _turns_about_z(8)
+    whole = symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 3, translation_steps=1, reach_deg=180)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the default reach is enough here: no warning
+        near = symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 3, translation_steps=1)
+    kept = torch.isfinite(near.log_density)
+    assert int(kept.sum()) < len(kept) // 10  # far fewer cells evaluated
+    assert float(whole.mass[~kept].sum()) < 1e-9
+    likely = kept & (whole.mass > 1e-12)  # far from every mode a cell misses its far components' tails
+    torch.testing.assert_close(near.log_density[likely], whole.log_density[likely], atol=1e-9, rtol=0)
+
+
+def test_the_exact_answer_warns_when_its_reach_is_short_and_rejects_bad_input():
+    from kipode.oracle import symmetric_oracle_distribution
+    from tests.helpers import K_CROP, T_OBJ
+
+    kp, R = _exact_scene()
+    S = _turns_about_z(2)
+    with pytest.warns(UserWarning, match="reach_deg"):  # 3 px Gaussians: components far wider than 1 degree
+        symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 3, sigma=3.0, translation_steps=1, reach_deg=1)
+    for bad in (0, -5, 181, math.nan, True, "10"):
+        with pytest.raises(ValueError, match="reach_deg"):
+            symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 1, reach_deg=bad)
+    with pytest.raises(ValueError, match="symmetries: empty"):
+        symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, torch.zeros(0, 3, 3), 64, 1)
+    with pytest.raises(ValueError, match="recursion"):
+        symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, -1)
+    with pytest.raises(ShapeError, match="t_est"):
+        symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 1, t_est=torch.zeros(2))

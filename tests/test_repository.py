@@ -9,7 +9,7 @@ enters git, not just what is on disk:
   indentation (a little below the bytes they take in the ``.ipynb``);
 - no stray top-level folder ``11/`` (figures once written by no code) and nothing under
   ``data/models/`` but the shipped model and its records (the stage 1-7 records live in git
-  history, see ``data/models/README.md``).
+  history, see ``data/models/README.md``; ``default_stages.json`` is their compact join).
 
 The git checks read ``git ls-files`` (the index) and skip, saying why, outside a git checkout.
 """
@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 MAX_FILE_BYTES = 25_000_000
 MAX_OUTPUT_BYTES = 400_000
 MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_curve.png", "train.log",
+               "default_stages.json",  # the eight stages' histories joined, downsampled (under 100 kB)
                "lmo.pt", "lmo_history.json", "lmo_loss_curve.png", "lmo_train.log"}
 NOTEBOOKS = sorted(p for p in (REPO / "notebooks").rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 

@@ -16,6 +16,7 @@ import pytest
 import torch
 from torch.utils.data import Dataset
 
+from kipode._rng import rng_state, set_rng_state
 from kipode.checkpoint import (
     export_model,
     init_from_checkpoint,
@@ -26,16 +27,14 @@ from kipode.checkpoint import (
 )
 from kipode.cli import main
 from kipode.data.crops import target_entropy
+from kipode.data.loading import collate
 from kipode.distribution import rotation_distribution
 from kipode.evaluate import EvalCase, evaluate_cases
 from kipode.model import KeypointUNet, predict_log_heatmaps
 from kipode.train import (
     TrainConfig,
     TrainState,
-    _collate,
     _lr_factor,
-    _rng_state,
-    _set_rng_state,
     fit,
     quick_config,
     train_step,
@@ -266,9 +265,9 @@ def test_lr_schedule():
 
 
 def test_rng_state_round_trip():
-    state = _rng_state()
+    state = rng_state()
     a = (torch.rand(3), np.random.rand(3), random.random())  # noqa: NPY002 - the global RNG is the point
-    _set_rng_state(state)
+    set_rng_state(state)
     b = (torch.rand(3), np.random.rand(3), random.random())  # noqa: NPY002
     assert torch.equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
 
@@ -308,7 +307,7 @@ def test_validate_equals_the_evaluation_protocol():
 
 def test_train_state_save_and_restore_continue_exactly(tmp_path):
     data = FakeCrops(16)
-    batches = [_collate([data[i] for i in range(j, j + 4)]) for j in range(0, 16, 4)]
+    batches = [collate([data[i] for i in range(j, j + 4)]) for j in range(0, 16, 4)]
 
     def fresh(seed):
         net = _net(seed=seed).train()

@@ -208,3 +208,103 @@ def test_plot_annotations_draws_every_instance():
     with pytest.raises(ValueError, match="image"):
         plot_annotations(np.zeros((120, 160)), recs)
     plt.close(fig)
+
+
+def _staged_record():
+    """Two stages of 4 steps (the second on a new validation set), two points each, known values."""
+    return {"n_keypoints": 16, "crop_size": 64,
+            "stages": [{"stage": 1, "start_step": 0, "steps": 4, "entropy_floor": 45.4, "val_crops": 29,
+                        "val_recursion": 2},
+                       {"stage": 2, "start_step": 4, "steps": 4, "entropy_floor": 6.6, "val_crops": 25,
+                        "val_recursion": 2}],
+            "train": {"step": [2, 4, 6, 8], "hours": [0.1, 0.2, 0.3, 0.4], "stage": [1, 1, 2, 2],
+                      "loss": [130.0, 80.0, 70.0, 60.0], "lr": [1e-3, 1e-4, 1e-3, 1e-4]},
+            "val": {"step": [2, 4, 6, 8], "stage": [1, 1, 2, 2], "mean_ll": [0.0, 1.0, 2.0, 3.0],
+                    "objects": {"box": [0.5, 1.5, None, 3.5]}}}
+
+
+def test_plot_stage_history_draws_stages_floors_and_breaks():
+    from kipode.viz import plot_stage_history
+
+    fig = plot_stage_history(_staged_record())
+    ax_loss, ax_val, ax_lr = fig.axes[:3]
+    assert [ax.get_ylabel() for ax in (ax_loss, ax_val, ax_lr)] == [
+        "loss, Eq. 7 (nats)", "validation meanLL (nats)", "learning rate"]
+    lines = {ln.get_label(): ln for ln in ax_loss.lines}
+    np.testing.assert_array_equal(lines["training loss"].get_xydata(),
+                                  [[2, 130], [4, 80], [6, 70], [8, 60]])
+    assert lines["uniform heatmaps 133.1"].get_ydata()[0] == pytest.approx(16 * math.log(64**2))
+    floors = [ln.get_ydata().tolist() for ln in ax_loss.lines if ln.get_linestyle() == ":"]
+    assert floors == [[45.4, 45.4], [6.6, 6.6]]  # each stage's own floor over its own steps
+    # a stage boundary at step 4 in every panel, the stage numbers on top
+    for ax in (ax_loss, ax_val, ax_lr):
+        bounds = [ln.get_xdata()[0] for ln in ax.lines if ln.get_color() == "0.5"]  # the dashed grey lines
+        assert bounds == [4]
+    assert [t.get_text() for t in ax_loss.texts] == ["1", "2"]
+    # the meanLL line is broken (a NaN) where the validation set changes; a missing object value is NaN too
+    mean = {ln.get_label(): ln for ln in ax_val.lines}["all objects"].get_ydata()
+    np.testing.assert_array_equal(np.isnan(mean), [False, False, True, False, False])
+    box = {ln.get_label(): ln for ln in ax_val.lines}["box"].get_ydata()
+    np.testing.assert_array_equal(np.isnan(box), [False, False, True, True, False])
+    bound = {ln.get_label(): ln for ln in ax_val.lines}["bound, recursion 2: 6.15"].get_ydata()[0]
+    assert bound == pytest.approx(math.log(72 * 64 / math.pi**2))
+    assert ax_lr.get_yscale() == "log" and ax_lr.get_xlim() == (0.0, 8.0)
+
+
+def test_plot_stage_history_draws_a_subset_of_stages():
+    from kipode.viz import plot_stage_history
+
+    fig = plot_stage_history(_staged_record(), stages=[2], title="stage 2")
+    ax_loss, ax_val, ax_lr = fig.axes[:3]
+    assert ax_lr.get_xlim() == (4.0, 8.0) and [t.get_text() for t in ax_loss.texts] == ["2"]
+    loss = {ln.get_label(): ln for ln in ax_loss.lines}
+    assert loss["training loss"].get_xdata().tolist() == [6, 8]
+    assert not any(lbl.startswith("uniform") for lbl in loss)  # 70 nats is far from the uniform 133
+    assert fig._suptitle.get_text() == "stage 2"
+    with pytest.raises(ValueError, match="stages"):
+        plot_stage_history(_staged_record(), stages=[3])
+    with pytest.raises(ValueError, match="record"):
+        plot_stage_history({"stages": [], "train": {}})
+
+
+def _pose_row(r=20, n=4, seed=0, **extra):
+    g = torch.Generator().manual_seed(seed)
+    logh = torch.log_softmax(torch.randn(n, r * r, generator=g), -1).reshape(n, r, r)
+    grid = healpix_grid(1)
+    return {"image": torch.rand(3, r, r, generator=g), "log_heatmaps": logh, "rotations": grid,
+            "probabilities": torch.rand(len(grid), generator=g), **extra}
+
+
+def test_plot_pose_figure_composes_rows_of_crop_heatmaps_and_map():
+    from kipode.viz import plot_pose_figure
+
+    kp = torch.tensor([[3.0, 4.0], [10.0, 12.0], [15.0, 2.0], [1.0, 1.0]])
+    rows = [_pose_row(keypoints_2d=kp, rotation_true=torch.eye(3), label="box", title="ln p = 1"),
+            _pose_row(seed=1, label="clamp")]
+    fig = plot_pose_figure(rows, channels=(0, 2))
+    maps = [ax for ax in fig.axes if ax.name == "mollweide"]
+    assert len(maps) == 2 and maps[0].get_title() == "ln p = 1"
+    first = fig.axes[:3]  # the first row: crop, k_1, k_3
+    assert [ax.get_title() for ax in first] == ["crop", r"$\log p(k_{1} \mid I)$", r"$\log p(k_{3} \mid I)$"]
+    assert first[0].get_ylabel() == "box"
+    # each heatmap is drawn in nats below its own peak, on the one shared scale of the colour bar
+    shown = np.asarray(first[2].images[0].get_array())
+    np.testing.assert_allclose(shown, (rows[0]["log_heatmaps"][2] - rows[0]["log_heatmaps"][2].max()).double().numpy())
+    assert first[2].images[0].norm.vmin == -12.0 and first[2].images[0].norm.vmax == 0.0
+    # keypoint 3's cross on its heatmap and on the crop, at its pixel
+    np.testing.assert_allclose(first[2].lines[0].get_xydata()[0], kp[2].numpy())
+    assert len(first[0].lines) == 2
+    assert all(len(ax.lines) == 0 for ax in fig.axes[4:6])  # no keypoints given for the second row
+
+
+def test_plot_pose_figure_rejects_bad_rows():
+    from kipode.viz import plot_pose_figure
+
+    with pytest.raises(ValueError, match="rows"):
+        plot_pose_figure([])
+    with pytest.raises(ValueError, match="lacks"):
+        plot_pose_figure([{"image": torch.rand(3, 8, 8)}])
+    with pytest.raises(ValueError, match="channels"):
+        plot_pose_figure([_pose_row(n=2)], channels=(0, 2))
+    with pytest.raises(ValueError, match="differs"):
+        plot_pose_figure([dict(_pose_row(), image=torch.rand(3, 9, 9))])

@@ -59,7 +59,8 @@ def test_explorer_contract_widgets_and_classes(explorer):
     for img in (ex.heatmap_image, ex.mollweide_image):
         assert bytes(img.value[:8]) == b"\x89PNG\r\n\x1a\n" and len(img.value) > 2000
     assert ex.error_html.value == ""
-    assert "log-likelihood" in ex.loglik_label.value and "k7:" in ex.loglik_label.value
+    # keypoints are named k_1 ... k_N: the last of the 8 is k_8
+    assert "log-likelihood" in ex.loglik_label.value and "k<sub>8</sub>:" in ex.loglik_label.value
 
 
 def test_turning_the_pose_changes_the_likelihood(explorer):

@@ -90,6 +90,47 @@ def _split_per_object(cases, n_test: int):
     return test, rest
 
 
+def _write_json(js: dict, path: str) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(js, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, root: Path, *,
+              t_data: float) -> int:
+    """The protocol for an IPDF checkpoint: the same crops (cut around the same keypoints as
+    Ki-Pode's), grid and metric; the network's own density needs no approximation."""
+    from kipode.baselines.ipdf import evaluate_ipdf
+    from kipode.cases import select_items
+    from kipode.keypoints import object_keypoints
+
+    if list(args.approx) != ["coupled"] or args.calibration_images is not None:
+        raise ValueError(f"--approx, --calibration-images: {args.checkpoint} is an IPDF network, whose "
+                         "density is its own; approximations of the keypoint likelihood apply to Ki-Pode "
+                         "models only")
+    # The crop boxes are drawn around the projected keypoints and the silhouette: the keypoints
+    # Ki-Pode's models use (furthest points, N = 16, seed 0), so both methods see the same crops.
+    crops = _crop_dataset(list(dataset), object_keypoints(objects), int(meta["crop_size"]), args.seed)
+    items, _ = select_items(crops, args.images_per_object)
+    t1 = time.perf_counter()
+    items = list(items)
+    t_crops = time.perf_counter() - t1
+    result = evaluate_ipdf(model, items, recursion=args.recursion, names={o.obj_id: o.name for o in objects},
+                           symmetries={o.obj_id: o.symmetries() for o in objects}, seed=args.seed,
+                           progress=not args.no_progress)
+    n = sum(o.n for o in result.objects.values())
+    print(f"kipode evaluate: IPDF model {args.checkpoint} on {root} ({args.split}), seed {args.seed}")
+    print(result.table())
+    print(f"time: data {t_data:.1f} s, crops {t_crops:.1f} s, network + distributions {result.seconds:.1f} s "
+          f"({1000 * result.seconds / n:.0f} ms per image)")
+    if args.json:
+        js = dict(result.to_json(),
+                  seconds={"data": t_data, "crops": t_crops, "distributions": result.seconds})
+        _write_json(js, args.json)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
     from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
@@ -153,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         model, meta = load_model(args.checkpoint)
         check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
+        if meta.get("method", "kipode") == "ipdf":
+            return _run_ipdf(args, model, meta, dataset, objects, root, t_data=time.perf_counter() - t0)
         keypoints = keypoints_from_meta(meta)
         crop_size = int(meta.get("crop_size", 64))
         source = f"model {args.checkpoint or 'shipped default'}"
@@ -208,8 +251,6 @@ def run(args: argparse.Namespace) -> int:
             js["exact"] = full["exact"]
         if n_cal:
             js["calibration"] = {**full["calibration"], "validation_crops": len(val_cases)}
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(js, indent=2) + "\n")
-        print(f"wrote {out}")
+        js["seconds"] = {"data": t_data, "crops_and_heatmaps": t_heat, "distributions": secs}
+        _write_json(js, args.json)
     return 0
