@@ -279,8 +279,8 @@ def symmetric_oracle_distribution(keypoints, R, t, K, symmetries, size: int, rec
     t0 = tv if t_est is None else as_tensor(t_est, "t_est", dtype=kp.dtype)
     check_shape(t0, (3,), "t_est")
     s = check_recursion(recursion)
-    if isinstance(reach_deg, bool) or not isinstance(reach_deg, (int, float, np.integer, np.floating)) or not (
-            math.isfinite(reach_deg) and 0 < reach_deg <= 180):
+    number = isinstance(reach_deg, (int, float, np.integer, np.floating)) and not isinstance(reach_deg, bool)
+    if not (number and math.isfinite(reach_deg) and 0 < reach_deg <= 180):
         raise ValueError(f"reach_deg: must be a number of degrees in (0, 180], got {reach_deg!r}")
     # at least three spacings: the nearest cells of each R S are in (one spacing), and the edge checked
     # below, the outer spacing, lies well away from the component's centre on a coarse grid

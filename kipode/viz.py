@@ -797,7 +797,7 @@ def plot_pose_figure(
     dynamic_range: float = 12.0,
     dpi: int | None = None,
 ) -> Figure:
-    """The paper's Figure 1: per row a crop, the log-heatmaps of chosen keypoints and its rotation distribution.
+    """The paper's Figure 1: rows of a crop, the log-heatmaps of some keypoints and the rotation distribution.
 
     One row per image, as the paper composes it: the crop, ``log p(k_i | I)`` of each keypoint in
     ``channels`` (scaled like :func:`plot_heatmaps`: ``dynamic_range`` nats below each panel's own

@@ -311,7 +311,7 @@ def test_a_margin_keeps_the_marginals_of_a_tight_crop():
         pose_uncertain_oracle(tight, 10.0, samples=100, margin=-1)
 
 
-# ----------------------------------------------------------------------------- the symmetric oracle's exact answer
+# ------------------------------------------------------------------------ the symmetric oracle's exact answer
 
 
 def _exact_scene(dtype=torch.float64):
@@ -334,10 +334,11 @@ def test_the_exact_answer_with_one_symmetry_is_eq4_of_the_plain_oracle(dtype):
     exact = symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, identity, 64, 1, translation_steps=3,
                                           reach_deg=180)
     plain = oracle_log_heatmaps(project(transform_points(R, T_OBJ.to(dtype), kp), K_CROP.to(dtype)), 64)
-    eq4 = rotation_distribution(plain, kp, K_CROP, T_OBJ, recursion=1, translation_steps=3, approx="independent")
+    eq4 = rotation_distribution(plain, kp, K_CROP, T_OBJ, recursion=1, translation_steps=3,
+                                approx="independent")
     assert exact.log_density.dtype == dtype and exact.recursion == 1
-    torch.testing.assert_close(exact.log_density, eq4.log_density, atol=1e-4 if dtype == torch.float32 else 1e-9,
-                               rtol=0)
+    atol = 1e-4 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(exact.log_density, eq4.log_density, atol=atol, rtol=0)
 
 
 def test_the_exact_answer_is_the_mixture_of_the_products_and_keeps_both_modes():
@@ -353,8 +354,8 @@ def test_the_exact_answer_is_the_mixture_of_the_products_and_keeps_both_modes():
     exact = symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 2, translation_steps=3, reach_deg=180)
     # by hand: Eq. 4 on each component's own Gaussians, summed over the components in log space
     grid = healpix_grid(2, dtype=torch.float64)
-    parts = [grid_log_likelihood(oracle_log_heatmaps(project(transform_points(R, T_OBJ, kp @ Sj.T), K_CROP), 64),
-                                 kp, grid, T_OBJ, K_CROP, 3, 0.010, "independent") for Sj in S]
+    heat = [oracle_log_heatmaps(project(transform_points(R, T_OBJ, kp @ Sj.T), K_CROP), 64) for Sj in S]
+    parts = [grid_log_likelihood(h, kp, grid, T_OBJ, K_CROP, 3, 0.010, "independent") for h in heat]
     by_hand = RotationDistribution.from_log_density(2, torch.logsumexp(torch.stack(parts), 0))
     torch.testing.assert_close(exact.log_density, by_hand.log_density, atol=1e-9, rtol=0)
     # and Eq. 4 on the mixture heatmaps gives the same masses: near each mode its keypoints read the
@@ -362,7 +363,8 @@ def test_the_exact_answer_is_the_mixture_of_the_products_and_keeps_both_modes():
     from kipode.distribution import rotation_distribution
 
     mixed = symmetric_oracle_log_heatmaps(kp, R, T_OBJ, K_CROP, S, 64)
-    eq4 = rotation_distribution(mixed, kp, K_CROP, T_OBJ, recursion=2, translation_steps=3, approx="independent")
+    eq4 = rotation_distribution(mixed, kp, K_CROP, T_OBJ, recursion=2, translation_steps=3,
+                                approx="independent")
     torch.testing.assert_close(exact.mass, eq4.mass, atol=1e-6, rtol=0)  # (not far from both modes)
     # all the mass near R or R S (15 degrees), a fair share at each
     near = [float(exact.mass[geodesic_distance(exact.grid, X) < math.radians(15)].sum()) for X in R @ S]
@@ -395,7 +397,8 @@ def test_the_exact_answer_warns_when_its_reach_is_short_and_rejects_bad_input():
     kp, R = _exact_scene()
     S = _turns_about_z(2)
     with pytest.warns(UserWarning, match="reach_deg"):  # 3 px Gaussians: components far wider than 1 degree
-        symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 3, sigma=3.0, translation_steps=1, reach_deg=1)
+        symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 3, sigma=3.0, translation_steps=1,
+                                      reach_deg=1)
     for bad in (0, -5, 181, math.nan, True, "10"):
         with pytest.raises(ValueError, match="reach_deg"):
             symmetric_oracle_distribution(kp, R, T_OBJ, K_CROP, S, 64, 1, reach_deg=bad)

@@ -289,7 +289,8 @@ def test_plot_pose_figure_composes_rows_of_crop_heatmaps_and_map():
     assert first[0].get_ylabel() == "box"
     # each heatmap is drawn in nats below its own peak, on the one shared scale of the colour bar
     shown = np.asarray(first[2].images[0].get_array())
-    np.testing.assert_allclose(shown, (rows[0]["log_heatmaps"][2] - rows[0]["log_heatmaps"][2].max()).double().numpy())
+    k3 = rows[0]["log_heatmaps"][2].double()
+    np.testing.assert_allclose(shown, (k3 - k3.max()).numpy())
     assert first[2].images[0].norm.vmin == -12.0 and first[2].images[0].norm.vmax == 0.0
     # keypoint 3's cross on its heatmap and on the crop, at its pixel
     np.testing.assert_allclose(first[2].lines[0].get_xydata()[0], kp[2].numpy())
