@@ -28,7 +28,8 @@ MAX_FILE_BYTES = 25_000_000
 MAX_OUTPUT_BYTES = 400_000
 MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_curve.png", "train.log",
                "default_stages.json",  # the eight stages' histories joined, downsampled (under 100 kB)
-               "lmo.pt", "lmo_history.json", "lmo_loss_curve.png", "lmo_train.log"}
+               "lmo.pt", "lmo_history.json", "lmo_loss_curve.png", "lmo_train.log",
+               "ablation_targets.json"}  # the target ablation of Sec. 3.2 (one-hot vs Gaussians), a few kB
 NOTEBOOKS = sorted(p for p in (REPO / "notebooks").rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 
 
