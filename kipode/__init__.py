@@ -2,7 +2,8 @@
 
 A small library behind step-by-step notebooks. The modules, in the order data flows
 through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distribution``, ``objects``,
-``keypoints``, ``rendering``, ``data``, ``model``, ``checkpoint``, ``config``, ``train``, ``oracle``,
+``keypoints``, ``rendering``, ``data``, ``model``, ``checkpoint``, ``config``, ``train``, ``recipes``
+(training recipes), ``distributed`` (kipode under torchrun), ``oracle``,
 ``cases``, ``evaluate``, ``compare``, ``calibration``, ``viz``, ``widgets``, ``cli``, and ``toy`` (the
 exactly solvable toy world of the first lessons). Equation numbers refer to Iversen, Haugaard and
 Buch, BMVC 2022.
@@ -34,8 +35,8 @@ _EXPORTS = {
     "render": "kipode.rendering", "render_scene": "kipode.rendering",
 }
 _SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "rendering", "data",
-               "model", "checkpoint", "config", "train", "oracle", "cases", "evaluate", "compare",
-               "calibration", "viz", "widgets", "cli", "toy")
+               "model", "checkpoint", "config", "train", "recipes", "distributed", "oracle", "cases",
+               "evaluate", "compare", "calibration", "viz", "widgets", "cli", "toy")
 
 
 def __getattr__(name: str):

@@ -51,6 +51,7 @@ __all__ = [
     "coverage",
     "credible_mass_bounds",
     "randomized_credible_mass",
+    "skip_credible_draws",
     "level_key",
     "TauFit",
     "default_taus",
@@ -178,8 +179,24 @@ def randomized_credible_mass(dist, R, *, generator: torch.Generator | None = Non
         (torch.Size([72]), True)
     """
     lo, hi = credible_mass_bounds(dist, R)
-    u = torch.rand(lo.shape, generator=generator, dtype=torch.float64)
+    u = torch.rand(lo.shape, generator=generator, dtype=torch.float64)  # skip_credible_draws mirrors it
     return lo + u * (hi - lo)
+
+
+def skip_credible_draws(R, generator: torch.Generator | None) -> None:
+    """Advance ``generator`` exactly as :func:`randomized_credible_mass` at rotations ``R`` would,
+    computing nothing: a process that scores only its shard of the cases draws past the others'.
+
+    Example:
+        >>> a, b = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+        >>> from kipode.distribution import RotationDistribution
+        >>> _ = randomized_credible_mass(RotationDistribution.uniform(0), torch.eye(3), generator=a)
+        >>> skip_credible_draws(torch.eye(3), b)
+        >>> bool(torch.rand(1, generator=a) == torch.rand(1, generator=b))
+        True
+    """
+    if generator is not None:
+        torch.rand(torch.as_tensor(R).shape[:-2], generator=generator, dtype=torch.float64)
 
 
 # ----------------------------------------------------------------------------- the calibrated tau

@@ -459,7 +459,7 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
         ``dst``.
     """
     from kipode.data.crops import target_entropy
-    from kipode.viz import plot_history
+    from kipode.viz_history import plot_history
 
     dst = Path(dst)
     model, meta = load_model(src)
@@ -468,6 +468,10 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
         history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)
         meta = dict(meta, history=history)
     save_checkpoint(dst, model, meta, half=half)
-    plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"))
+    if meta.get("method", "kipode") == "ipdf":
+        plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"), title="kipode IPDF training",
+                     loss_label="IPDF query loss (nats)")
+    else:
+        plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"))
     atomic_write_text(dst.with_name(f"{dst.stem}_history.json"), json.dumps(history, indent=1))
     return dst

@@ -36,6 +36,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -44,7 +45,8 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
-from kipode.calibration import DEFAULT_LEVELS, TauFit, check_levels, fit_tau, level_key
+from kipode.calibration import DEFAULT_LEVELS, TauFit, check_levels, fit_tau, level_key, skip_credible_draws
+from kipode.distributed import shard as shard_of
 from kipode.distribution import LOG_UNIFORM, RotationDistribution, kl_divergence
 from kipode.evaluate import (
     DENSE_MAX_RECURSION,
@@ -186,6 +188,39 @@ class ApproximationComparison:
         tau = self.taus.get(name)
         return f"{name} (tau={tau:.3g})" if name == CALIBRATED and tau is not None else name
 
+    @classmethod
+    def merged(cls, parts: Sequence[ApproximationComparison]) -> ApproximationComparison:
+        """The comparison of all the cases from those of its shards, given in shard order
+        (:func:`compare_approximations` with ``shard=(rank, world)`` for every rank): each object's
+        per-image numbers are the shards' joined in order, so the result equals the unsharded one.
+        The calibration and the taus are the first part's (every shard fits the same); ``seconds``
+        is the slowest shard's."""
+        if not parts:
+            raise ValueError("parts: empty; give the shards' comparisons in shard order")
+        first = parts[0]
+        seconds = max(p.seconds for p in parts)
+        out = dataclasses.replace(first, results={}, kl={}, taus=dict(first.taus), seconds=seconds)
+
+        def join(results: Sequence[EvaluationResult]) -> EvaluationResult:
+            res = dataclasses.replace(results[0], objects={}, seconds=seconds)
+            for part in results:
+                for name, o in part.objects.items():
+                    into = res.objects.setdefault(name, ObjectResult(name))
+                    for f in dataclasses.fields(ObjectResult):
+                        if isinstance(getattr(o, f.name), list):
+                            getattr(into, f.name).extend(getattr(o, f.name))
+            return res
+
+        for name in first.results:
+            out.results[name] = join([p.results[name] for p in parts])
+            out.kl[name] = {}
+            for p in parts:
+                for obj, values in p.kl.get(name, {}).items():
+                    out.kl[name].setdefault(obj, []).extend(values)
+        if first.exact is not None:
+            out.exact = join([p.exact for p in parts])
+        return out
+
 
 def _exact_distribution(exact, i: int, case: EvalCase, recursion: int) -> RotationDistribution:
     if callable(exact) and not isinstance(exact, (Sequence, Mapping)):
@@ -252,6 +287,7 @@ def compare_approximations(
     true_position: bool = False,
     translation_steps: int = 11,
     progress: bool = True,
+    shard: tuple[int, int] | None = None,
 ) -> ApproximationComparison:
     """Score several approximations on the same cases (heatmaps computed once), beside an exact answer.
 
@@ -273,6 +309,10 @@ def compare_approximations(
         true_position: centre the translation grid on the true position.
         translation_steps: translation grid points per image axis (the paper: 11).
         progress: show tqdm bars.
+        shard: ``(rank, world)``: score only block ``rank`` of ``world`` contiguous blocks of the
+            cases (:func:`kipode.distributed.shard`), drawing past the other cases' tie-breaks, so
+            that :meth:`ApproximationComparison.merged` of all the blocks is the unsharded result
+            (``evaluate`` under torchrun). The calibration is fitted in full by every shard.
 
     Returns:
         An :class:`ApproximationComparison` (``.table()``, ``.to_json()``).
@@ -318,7 +358,12 @@ def compare_approximations(
     start = time.perf_counter()
     bar = tqdm(list(enumerate(cases)), desc=f"approximations (recursion {recursion}, {len(specs)} of them)",
                disable=not progress, unit="img", file=sys.stderr)
+    block = range(len(cases)) if shard is None else shard_of(len(cases), *shard)
     for i, case in bar:
+        if i not in block:  # another process's case: its draws, not its work
+            for gen in [*gens.values(), *([exact_gen] if exact is not None else [])]:
+                skip_credible_draws(case.R, gen)
+            continue
         ref = _exact_distribution(exact, i, case, recursion) if exact is not None else None
         if ref is not None:
             out.exact.objects.setdefault(case.name, ObjectResult(case.name)).add(ref, case, exact_gen)

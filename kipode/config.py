@@ -55,7 +55,9 @@ class TrainConfig:
         augment: the paper's training augmentations.
         n_keypoints: keypoints per object (paper: 16).
         sigma: standard deviation of the target Gaussians in pixels (paper: 1). Its blur stays in the
-            heatmaps and so in the pose distribution.
+            heatmaps and so in the pose distribution. 0: one-hot targets, all the mass on the pixel
+            nearest the projected keypoint, clamped into the crop (the paper's unregularised class,
+            :func:`kipode.data.crops.one_hot_heatmaps`).
         pretrained: a local torchvision ``resnet18`` state_dict for the encoder (width 1 only).
         init_backbone: a kipode checkpoint whose encoder and decoder the run starts from, whatever
             its objects (the per-object head starts afresh): new objects, e.g. a real dataset's.
@@ -156,6 +158,9 @@ class TrainConfig:
             raise ValueError(f"precision: must be one of {PRECISIONS}, got {self.precision!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps: must be a positive int or None, got {self.max_steps}")
+        from kipode.data.crops import _check_sigma  # the targets' own rule: >= 0 pixels, 0 = one-hot
+
+        _check_sigma(self.sigma, zero=True)
         return self
 
 

@@ -310,7 +310,7 @@ def _write_records(recipe: Recipe, out: Path, done: list[Stage], plot: bool) -> 
     joined = {"recipe": recipe.name, "path": str(recipe.path), **joined}
     atomic_write_text(out / "history.json", json.dumps(joined, indent=1))
     if plot:
-        from kipode.viz import plot_stage_history
+        from kipode.viz_history import plot_stage_history
 
         fig = plot_stage_history(joined, title=f"recipe {recipe.name}")
         fig.savefig(out / "loss_curve.png")

@@ -371,9 +371,13 @@ def _write_model(state: TrainState, run: _Run, *, final: bool = False, plot: boo
         return
     save_checkpoint(run.out / "model.pt", state.model, run.meta(state, final=final))
     if plot and run.config.plot:
-        from kipode.viz import plot_history
+        from kipode.viz_history import plot_history
 
-        plot_history(state.history, run.out / "loss_curve.png")
+        if method_of(state.model) == "ipdf":
+            plot_history(state.history, run.out / "loss_curve.png", title="kipode IPDF training",
+                         loss_label="IPDF query loss (nats)")
+        else:
+            plot_history(state.history, run.out / "loss_curve.png")
 
 
 def _run_validation(state: TrainState, run: _Run) -> None:

@@ -158,3 +158,23 @@ def test_on_the_pose_uncertain_oracle_the_calibrated_tau_is_calibrated():
     assert abs(exact["coverage"]["0.9"] - 0.9) <= 0.1
     assert exact["mean_ll"] >= max(v["mean_ll"] for v in js.values()) - 0.05
     assert "calibrated (tau=" in res.table()
+
+
+def test_shards_merged_in_order_are_the_unsharded_comparison():
+    """What ``evaluate`` does under torchrun: each process scores its block of the cases, drawing past
+    the others' tie-breaks; the blocks merged in order give the very numbers of one process."""
+    test, laws = pose_uncertain_oracle(_procedural_cases(1, seed=60), 10.0, samples=2000, seed=60)
+    val, _ = pose_uncertain_oracle(_procedural_cases(1, seed=61), 10.0, samples=2000, seed=61)
+    kw = dict(recursion=1, exact=laws, calibration_cases=val, translation_steps=1, progress=False, seed=3)
+    approx = ["coupled", 8.0, "calibrated"]
+    whole = compare_approximations(test, approx, **kw)
+    for world in (2, 3, 7):  # 7 > the 5 cases: some shards are empty
+        parts = [compare_approximations(test, approx, shard=(rank, world), **kw) for rank in range(world)]
+        assert sum(o.n for p in parts for o in p.results["coupled"].objects.values()) == len(test)
+        merged = ApproximationComparison.merged(parts)
+        assert merged.to_json() == whole.to_json(), world
+        for name in whole.names:
+            for obj, o in whole.results[name].objects.items():
+                assert merged.results[name].objects[obj].credible_masses == o.credible_masses
+    with pytest.raises(ValueError, match="parts: empty"):
+        ApproximationComparison.merged([])

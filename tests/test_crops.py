@@ -18,12 +18,21 @@ from kipode.data.augment import (
     photometric,
     random_gamma,
 )
-from kipode.data.crops import CropDataset, _warp, crop_box, crop_record, gaussian_heatmaps, target_entropy
+from kipode.data.crops import (
+    CropDataset,
+    _warp,
+    crop_box,
+    crop_record,
+    gaussian_heatmaps,
+    gaussian_log_heatmaps,
+    one_hot_heatmaps,
+    target_entropy,
+)
 from kipode.data.synthetic import random_background, random_rotation
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import make_object
 from kipode.rendering import render
-from tests.helpers import BATCH_SHAPES
+from tests.helpers import BATCH_SHAPES, FLOAT_DTYPES
 
 K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
 MUG = make_object("mug")
@@ -153,12 +162,117 @@ def test_target_entropy_falls_to_zero_with_sigma():
     assert target_entropy(0.2) > np.log(2 * np.pi * np.e * 0.2**2)  # where the continuous formula fails
 
 
-@pytest.mark.parametrize(("bad", "name"), [({"sigma": 0.0}, "sigma"), ({"sigma": float("nan")}, "sigma"),
+@pytest.mark.parametrize(("bad", "name"), [({"sigma": -0.5}, "sigma"), ({"sigma": float("nan")}, "sigma"),
                                            ({"sigma": 1.0, "n_keypoints": 0}, "n_keypoints"),
                                            ({"sigma": 1.0, "samples": 0}, "samples")])
 def test_target_entropy_rejects_bad_arguments(bad, name):
     with pytest.raises(ValueError, match=name):
         target_entropy(**bad)
+
+
+
+# ----------------------------------------------------------------------------- one-hot targets (sigma = 0)
+
+
+def _nearest_pixel_brute_force(pts: torch.Tensor, size: int) -> torch.Tensor:
+    """``(M, 2)`` points -> ``(M, 2)`` ``(u, v)`` of the grid pixel at the least Euclidean distance."""
+    g = torch.arange(size, dtype=torch.float64)
+    grid = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # (r*r, 2) (u, v)
+    d2 = ((pts.double()[:, None, :] - grid[None]) ** 2).sum(-1)  # (M, r*r)
+    return grid[d2.argmin(1)].long()
+
+
+def _argmax_uv(h: torch.Tensor) -> torch.Tensor:
+    """``(M, r, r)`` heatmaps -> ``(M, 2)`` ``(u, v)`` of their largest pixel."""
+    flat = h.flatten(-2).argmax(-1)
+    return torch.stack([flat % h.shape[-1], flat // h.shape[-1]], -1)
+
+
+def test_one_hot_puts_all_mass_on_the_nearest_pixel():
+    rng = np.random.default_rng(0)
+    # Inside, outside on each side, and far outside: the nearest pixel of the grid, clamped.
+    pts = torch.from_numpy(rng.uniform(-20.0, 36.0, (2000, 2)))
+    h = one_hot_heatmaps(pts, 16)
+    assert h.shape == (2000, 16, 16)
+    assert torch.equal(h.sum((-1, -2)), torch.ones(2000, dtype=h.dtype))
+    assert set(h.unique().tolist()) == {0.0, 1.0}  # one pixel holds everything
+    assert torch.equal(_argmax_uv(h), _nearest_pixel_brute_force(pts, 16))
+    assert ((pts < -0.5) | (pts > 15.5)).any(-1).sum() > 500  # many points were outside the crop
+
+
+def test_one_hot_round_trips_pixel_centres_and_edges():
+    size = 8
+    g = torch.arange(size, dtype=torch.float32)
+    centres = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)  # (64, 2) every pixel
+    assert torch.equal(_argmax_uv(one_hot_heatmaps(centres, size)), centres.long())  # centre -> its pixel
+    jitter = torch.from_numpy(np.random.default_rng(1).uniform(-0.49, 0.49, centres.shape)).float()
+    assert torch.equal(_argmax_uv(one_hot_heatmaps(centres + jitter, size)), centres.long())
+    # Halves round up; the crop's outer edges (-0.5 and size - 0.5) stay on the border pixels.
+    edges = torch.tensor([[2.5, 3.5], [-0.5, -0.5], [size - 0.5, size - 0.5], [-0.5, size - 0.5]])
+    assert _argmax_uv(one_hot_heatmaps(edges, size)).tolist() == [[3, 4], [0, 0], [7, 7], [0, 7]]
+
+
+def test_one_hot_is_the_limit_of_narrow_gaussians():
+    rng = np.random.default_rng(2)
+    pts = torch.from_numpy(rng.uniform(-5.0, 20.0, (500, 2)))
+    frac = pts - pts.floor()
+    pts = pts[((frac - 0.5).abs() > 0.05).all(-1)]  # away from ties, where the Gaussian splits its mass
+    hard = gaussian_heatmaps(pts, 16, sigma=0)
+    assert torch.equal(hard, one_hot_heatmaps(pts, 16).float()) and hard.dtype == torch.float32
+    narrow = gaussian_heatmaps(pts, 16, sigma=0.05)
+    assert (narrow - hard).abs().max() < 1e-6
+    assert torch.equal(_argmax_uv(gaussian_heatmaps(pts, 16, sigma=0.3)), _argmax_uv(hard))
+
+
+@pytest.mark.parametrize("batch", BATCH_SHAPES)
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_one_hot_batch_shapes_and_dtype(batch, dtype):
+    pts = torch.full((*batch, 5, 2), 3.2, dtype=dtype)
+    h = one_hot_heatmaps(pts, 8)
+    assert h.shape == (*batch, 5, 8, 8) and h.dtype == dtype
+    assert torch.equal(h[..., 3, 3], torch.ones((*batch, 5), dtype=dtype))
+    assert one_hot_heatmaps(torch.tensor([[1, 2]]), 4).dtype == torch.float32  # integer input
+    assert gaussian_heatmaps(pts, 8, sigma=0).shape == (*batch, 5, 8, 8)
+
+
+def test_one_hot_and_sigma_errors_name_the_argument():
+    with pytest.raises(ValueError, match="points_2d"):
+        one_hot_heatmaps(torch.zeros(4, 3), 8)
+    with pytest.raises(ValueError, match="points_2d: must be finite"):
+        one_hot_heatmaps(torch.tensor([[float("nan"), 1.0]]), 8)
+    with pytest.raises(ValueError, match="size"):
+        one_hot_heatmaps(torch.zeros(4, 2), 0)
+    for sigma in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="sigma: must be a number of pixels >= 0"):
+            gaussian_heatmaps(torch.zeros(4, 2), 8, sigma=sigma)
+    with pytest.raises(ValueError, match="sigma: must be a positive number.*one_hot_heatmaps"):
+        gaussian_log_heatmaps(torch.zeros(4, 2), 8, sigma=0)  # a one-hot has no finite log
+
+
+def test_target_entropy_of_one_hot_targets_is_zero():
+    assert target_entropy(0, 16) == 0.0 and target_entropy(0.0) == 0.0
+    h = gaussian_heatmaps(torch.from_numpy(np.random.default_rng(4).uniform(3, 12, (50, 2))), 16, sigma=0)
+    assert float(-torch.special.xlogy(h, h).sum()) == 0.0  # the targets' own entropy (0 log 0 = 0)
+    assert 0.0 < target_entropy(0.01) < target_entropy(0.05) < 0.05  # the Gaussians' entropy tends to it
+
+
+def test_one_hot_targets_through_crop_record_and_the_dataset():
+    R, t, out = _scene(6)
+    c = crop_record(out.rgb, K, R, t, KP, crop_size=64, seed=0, sigma=0)
+    tg, kp2d = c["target"], c["keypoints_2d"]
+    assert tg.shape == (16, 64, 64) and tg.dtype == torch.float32
+    assert torch.equal(tg.sum((-1, -2)), torch.ones(16))
+    assert torch.equal(_argmax_uv(tg), _nearest_pixel_brute_force(kp2d, 64))
+    soft = crop_record(out.rgb, K, R, t, KP, crop_size=64, seed=0, sigma=1.0)  # same draws, other targets
+    assert torch.equal(soft["image"], c["image"]) and torch.equal(soft["keypoints_2d"], kp2d)
+    recs = _records(2)
+    ds = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=0, sigma=0, augment=True)
+    for i in range(2):
+        item = ds[i]
+        assert set(item["target"].unique().tolist()) == {0.0, 1.0}
+        assert torch.equal(_argmax_uv(item["target"]), _nearest_pixel_brute_force(item["keypoints_2d"], 32))
+    with pytest.raises(ValueError, match="sigma"):
+        CropDataset(recs, {MUG.obj_id: KP}, sigma=-1.0)
 
 
 def test_area_shrinking_matches_inter_area():

@@ -128,7 +128,8 @@ def test_evaluate_cases_json_schema_and_values():
     cases = _oracle_cases()
     res = evaluate_cases(cases, recursion=1, translation_steps=3, progress=False)
     js = res.to_json()
-    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
+    assert set(js) == {"method", "recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
+    assert js["method"] == "kipode"
     assert js["recursion"] == 1 and js["uniform_ll"] == uniform_ll() and js["upper_bound"] == upper_bound(1)
     assert set(js["objects"]) == {"a", "b"}
     for o in js["objects"].values():
@@ -203,7 +204,9 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "box" in printed and "clamp" in printed and "upper bound" in printed
     js = json.loads(out.read_text())
-    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects", "approximations"}
+    assert {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects", "approximations",
+            "processes"} <= set(js)
+    assert js["processes"] == 1  # one process without torchrun
     assert list(js["objects"]) == ["box", "clamp"] and all(o["n"] == 2 for o in js["objects"].values())
     assert list(js["approximations"]) == ["coupled"]
     assert js["approximations"]["coupled"]["mean_ll"] == js["mean_ll"]

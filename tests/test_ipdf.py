@@ -226,6 +226,7 @@ def test_cli_evaluates_an_ipdf_checkpoint_on_the_same_protocol(tmp_path, monkeyp
     js = json.loads(out.read_text())
     assert js["method"] == "ipdf" and js["recursion"] == 1 and set(js["objects"]) == set(OBJECT_NAMES)
     assert all(o["n"] == 1 for o in js["objects"].values()) and "distributions" in js["seconds"]
+    assert js["processes"] == 1
     assert main(["evaluate", "--checkpoint", str(path), "--seed", "3", "--images-per-object", "1",
                  "--recursion", "1", "--approx", "independent", "--no-progress"]) != 0
     assert "approximations of the keypoint likelihood apply to Ki-Pode" in capsys.readouterr().err

@@ -75,7 +75,8 @@ def test_quick_recipe_killed_twice_ends_with_the_uninterrupted_weights(tmp_path,
     # a finished recipe run again does nothing but say so
     again: list[str] = []
     run_recipe("quick", cut, log=again.append)
-    assert sum("skipped" in line for line in again) == 2 and not any(line.startswith("step ") for line in again)
+    assert sum("skipped" in line for line in again) == 2
+    assert not any(line.startswith("step ") for line in again)
 
 
 def test_recipe_command_line_refuses_what_the_recipe_sets(tmp_path, capsys):
@@ -83,14 +84,14 @@ def test_recipe_command_line_refuses_what_the_recipe_sets(tmp_path, capsys):
     for argv, message in [(["--lr", "1e-3"], "--lr: set by the recipe"),
                           (["--no-augment"], "--no-augment: set by the recipe"),
                           (["--quick"], "--quick, --recipe: give one of them"),
-                          (["--epochs", "10"], "--epochs: set by the recipe")]:  # 10 is the default: still given
+                          (["--epochs", "10"], "--epochs: set by the recipe")]:  # the default, still given
         assert main(["train", "--recipe", "quick", *out, *argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
     assert main(["train", "--recipe", "quick"]) == 2
     assert "--recipe: needs --out DIR" in capsys.readouterr().err
     assert main(["train", "--recipe", "no-such-recipe", *out]) == 2
     err = capsys.readouterr().err
-    assert "no-such-recipe" in err and "default, lmo, quick" in err
+    assert "no-such-recipe" in err and all(name in err for name in ("default", "lmo", "quick"))
     assert not (tmp_path / "r").exists()  # nothing ran
 
 
@@ -162,10 +163,14 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
     assert names == [f"stage{i}" for i in range(1, 8)] + [f"stage8-{j}" for j in range(1, 11)]
     o = {s.name: s.options for s in default.stages}
     # data/models/README.md's table: images per object, epochs (max steps), peak lr, sigma, start
-    table = {"stage1": (1000, 64, None, 2e-3, 1.0, None), "stage2": (4800, 8, None, 1e-3, 1.0, "stage1"),
-             "stage3": (7200, 8, None, 5e-4, 1.0, "stage2"), "stage4": (12000, 6, None, 4e-4, 1.0, "stage3"),
-             "stage5": (19200, 3, None, 3e-4, 1.0, "stage4"), "stage6": (19200, 4, 10500, 2e-4, 1.0, "stage5"),
-             "stage7": (19200, 4, 9000, 2e-4, 0.25, "stage6"), "stage8-1": (19200, 1, 400, 2e-4, 0.25, "stage7"),
+    table = {"stage1": (1000, 64, None, 2e-3, 1.0, None),
+             "stage2": (4800, 8, None, 1e-3, 1.0, "stage1"),
+             "stage3": (7200, 8, None, 5e-4, 1.0, "stage2"),
+             "stage4": (12000, 6, None, 4e-4, 1.0, "stage3"),
+             "stage5": (19200, 3, None, 3e-4, 1.0, "stage4"),
+             "stage6": (19200, 4, 10500, 2e-4, 1.0, "stage5"),
+             "stage7": (19200, 4, 9000, 2e-4, 0.25, "stage6"),
+             "stage8-1": (19200, 1, 400, 2e-4, 0.25, "stage7"),
              "stage8-10": (19200, 1, 400, 2e-4, 0.25, "stage8-9")}
     for name, (ipo, epochs, max_steps, lr, sigma, init) in table.items():
         got = (o[name]["images_per_object"], o[name]["epochs"], o[name].get("max_steps"), o[name]["lr"],
@@ -182,3 +187,29 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
     assert (RECIPES_DIR.parent / "data" / "models" / "default.pt").is_file()
     quick = load_recipe("quick")
     assert len(quick.stages) >= 2
+
+
+def test_the_lmo_recipe_renders_as_the_readme_did(tmp_path, monkeypatch):
+    """Its [[render]] tables become `kipode render`'s options ({lmo} and {out} resolved), and its stage
+    trains on what they write, its encoder and decoder from the shipped default.pt."""
+    import kipode.cli.render as render_cli
+    from kipode import recipes
+    from kipode.data.bop import lmo_root
+
+    if lmo_root() is None:
+        pytest.skip("no LM-O dataset here ({lmo} has nothing to point at)")
+    seen = []
+    monkeypatch.setattr(render_cli, "run", lambda args: seen.append(vars(args)))
+    lmo = load_recipe("lmo")
+    for options in lmo.renders:
+        recipes._render(options, tmp_path, progress=False)
+    want = {"out": str(tmp_path / "lmo_synth"), "models": str(lmo_root() / "models"),
+            "camera": str(lmo_root() / "camera.json"), "distance": [346.0, 1500.0], "background": "clutter",
+            "distractors": [1, 4], "occluders": [0, 3]}
+    assert [{k: s[k] for k in want} for s in seen] == [want, want]
+    assert [(s["split"], s["seed"], s["images"]) for s in seen] == [("train", 0, 6000), ("val", 1, 200)]
+    config = recipes._stage_config(lmo.stages[0], lmo, tmp_path, {"device": "cpu"})
+    shipped = RECIPES_DIR.parent / "data" / "models" / "default.pt"
+    assert config.dataset == want["out"] and config.init_backbone == str(shipped)
+    with pytest.raises(ValueError, match="unknown option 'imgs'"):
+        recipes._render({"out": "x", "imgs": 3}, tmp_path, progress=False)

@@ -29,7 +29,10 @@ MAX_OUTPUT_BYTES = 400_000
 MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_curve.png", "train.log",
                "default_stages.json",  # the eight stages' histories joined, downsampled (under 100 kB)
                "lmo.pt", "lmo_history.json", "lmo_loss_curve.png", "lmo_train.log",
-               "ablation_targets.json"}  # the target ablation of Sec. 3.2 (one-hot vs Gaussians), a few kB
+               "ablation_targets.json",  # the target ablation of Sec. 3.2 (one-hot vs Gaussians), a few kB
+               "ipdf.pt", "ipdf_history.json", "ipdf_loss_curve.png", "ipdf_train.log",  # the IPDF baseline
+               # both methods' evaluate --json on the seed-13 test set, as data/models/README.md reports them
+               "comparison/kipode_seed13.json", "comparison/ipdf_seed13.json"}
 NOTEBOOKS = sorted(p for p in (REPO / "notebooks").rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 
 

@@ -251,6 +251,10 @@ def test_config_errors(tmp_path):
         _config(tmp_path, device="tpu").check()
     with pytest.raises(ValueError, match="precision: must be one of"):
         _config(tmp_path, precision="fp8").check()
+    assert TrainConfig(sigma=0).check().sigma == 0  # sigma 0: one-hot targets
+    for sigma in (-0.5, float("nan")):
+        with pytest.raises(ValueError, match="sigma: must be a number of pixels >= 0"):
+            TrainConfig(sigma=sigma).check()
     data = FakeCrops(3)
     with pytest.raises(ValueError, match="batch_size: 4 is larger than the training set"):
         fit(_net(), data, _config(tmp_path), keypoints=data.keypoints, log=_quiet)
@@ -393,3 +397,21 @@ def test_cli_errors(tmp_path, capsys):
     assert main([]) == 2
     with pytest.raises(SystemExit):
         main(["train", "--epochs", "many"])
+
+
+def test_cli_quick_mode_never_overrides_an_option_given(tmp_path, capsys):
+    """The README's ``train --epochs 2 --quick`` trains 2 epochs (quick mode's 4-step cap lifted);
+    ``--batch-size`` given wins too; the options not given take quick mode's values."""
+    out = tmp_path / "q"
+    assert main(["train", "--quick", "--epochs", "2", "--batch-size", "2", "--out", str(out)]) == 0
+    assert "quick mode (--quick): the options given win" in capsys.readouterr().err
+    _, meta = load_model(out / "model.pt")
+    args = meta["args"]
+    assert (args["epochs"], args["batch_size"], args["max_steps"]) == (2, 2, None)
+    assert (args["crop_size"], args["width"], args["images_per_object"]) == (32, 0.25, 3)  # quick's
+    assert meta["epoch"] == 2.0 and meta["step"] % 2 == 0 and meta["step"] >= 4
+    # an option given with its default value is given too: quick mode does not replace it
+    quick = tmp_path / "q2"
+    assert main(["train", "--quick", "--max-steps", "1", "--crop-size", "64", "--out", str(quick)]) == 0
+    _, meta = load_model(quick / "model.pt")
+    assert meta["crop_size"] == 64 and meta["step"] == 1

@@ -5,12 +5,16 @@ declares its options and ``run(args)`` runs it and returns the exit code; :data:
 them in the order ``--help`` shows them. Commands:
 
 * ``train``: train the keypoint U-Net (:mod:`kipode.train`), e.g.
-  ``python -m kipode train --dataset synthetic --out runs/demo --epochs 2 --quick``.
+  ``python -m kipode train --dataset synthetic --out runs/demo --epochs 2 --quick``, or every stage
+  of a recipe (:mod:`kipode.recipes`): ``python -m kipode train --recipe quick --out runs/q``.
 * ``evaluate``: the paper's meanLL protocol with calibration (:mod:`kipode.evaluate`), e.g.
   ``python -m kipode evaluate --seed 1 --images-per-object 20 --recursion 3 --json out.json``.
 * ``render``: write a synthetic BOP dataset of the procedural objects
   (:func:`kipode.data.synthetic.write_dataset`, resumable), e.g.
   ``python -m kipode render --out data/kipode_synth --split test --images 100 --seed 3``.
+
+Under ``torchrun --nproc_per_node=K -m kipode train|evaluate ...`` training runs data-parallel and
+evaluation shards its cases (:mod:`kipode.distributed`); :func:`main` leaves the process group at the end.
 """
 
 from __future__ import annotations
@@ -56,4 +60,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"python -m kipode {args.command}: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        if "torch.distributed" in sys.modules:  # under torchrun: leave the process group
+            from kipode import distributed
+
+            distributed.shutdown()
 

@@ -125,7 +125,8 @@ def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, roo
     print(f"time: data {t_data:.1f} s, crops {t_crops:.1f} s, network + distributions {result.seconds:.1f} s "
           f"({1000 * result.seconds / n:.0f} ms per image)")
     if args.json:
-        js = dict(result.to_json(),
+        # One process made these numbers (under torchrun, rank 0 alone evaluates an IPDF model).
+        js = dict(result.to_json(), processes=1,
                   seconds={"data": t_data, "crops": t_crops, "distributions": result.seconds})
         _write_json(js, args.json)
     return 0
@@ -133,8 +134,14 @@ def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, roo
 
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
+    from kipode import distributed
     from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
-    from kipode.compare import CALIBRATED, compare_approximations, named_approximations
+    from kipode.compare import (
+        CALIBRATED,
+        ApproximationComparison,
+        compare_approximations,
+        named_approximations,
+    )
     from kipode.data.bop import BopDataset, dataset_objects
     from kipode.data.testset import synthetic_test_set
     from kipode.evaluate import make_cases
@@ -169,8 +176,11 @@ def run(args: argparse.Namespace) -> int:
     elif args.calibration_images is not None:
         raise ValueError("--calibration-images: only with --approx calibrated")
     t0 = time.perf_counter()
+    ctx = distributed.setup("cpu")  # under torchrun: each process scores its block of the cases
+    progress = progress and ctx.main  # one set of progress bars
     if args.dataset == "synthetic":
-        root = synthetic_test_set(args.seed, args.images_per_object + n_cal, progress=progress)
+        with distributed.main_first():  # rank 0 renders the test set, the others then read it
+            root = synthetic_test_set(args.seed, args.images_per_object + n_cal, progress=progress)
     else:
         root = Path(args.dataset)
         if not root.is_dir():
@@ -194,8 +204,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         model, meta = load_model(args.checkpoint)
         check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
-        if meta.get("method", "kipode") == "ipdf":
-            return _run_ipdf(args, model, meta, dataset, objects, root, t_data=time.perf_counter() - t0)
+        if meta.get("method", "kipode") == "ipdf":  # not sharded: under torchrun rank 0 does it all
+            return _run_ipdf(args, model, meta, dataset, objects, root, t_data=time.perf_counter() - t0) \
+                if ctx.main else 0
         keypoints = keypoints_from_meta(meta)
         crop_size = int(meta.get("crop_size", 64))
         source = f"model {args.checkpoint or 'shipped default'}"
@@ -225,7 +236,12 @@ def run(args: argparse.Namespace) -> int:
     t_heat = time.perf_counter() - t1
     comparison = compare_approximations(cases, approximations, recursion=args.recursion, exact=laws,
                                         calibration_cases=val_cases if n_cal else None, seed=args.seed,
-                                        translation_steps=args.translation_steps, progress=progress)
+                                        translation_steps=args.translation_steps, progress=progress,
+                                        shard=(ctx.rank, ctx.world) if ctx.world > 1 else None)
+    parts = distributed.gather(comparison)  # rank 0 joins the blocks in order: one process's numbers
+    if not ctx.main:
+        return 0
+    comparison = ApproximationComparison.merged(parts) if ctx.world > 1 else comparison
     first = comparison.names[0]
     result = comparison.results[first]
     print(f"kipode evaluate: {source} on {root} ({args.split}), seed {args.seed}")
@@ -252,5 +268,6 @@ def run(args: argparse.Namespace) -> int:
         if n_cal:
             js["calibration"] = {**full["calibration"], "validation_crops": len(val_cases)}
         js["seconds"] = {"data": t_data, "crops_and_heatmaps": t_heat, "distributions": secs}
+        js["processes"] = ctx.world
         _write_json(js, args.json)
     return 0

@@ -53,7 +53,9 @@ def add_parser(sub) -> None:
                         "lmo) into OUT/<stage>, resumably; see kipode.recipes")
     p.add_argument("--out", default=d.out, help="output folder (default: %(default)s)")
     p.add_argument("--epochs", type=int, default=d.epochs, help="default: %(default)s")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="default: %(default)s")
+    p.add_argument("--batch-size", type=int, default=d.batch_size,
+                   help="crops per step, over all processes: under torchrun each of K takes 1/K "
+                        "(default: %(default)s)")
     p.add_argument("--crop-size", type=int, default=d.crop_size,
                    help="crop side in pixels, a multiple of 32 (default: %(default)s)")
     p.add_argument("--width", type=float, default=d.width,
@@ -88,7 +90,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-augment", dest="augment", action="store_false", help="turn augmentations off")
     p.add_argument("--sigma", type=float, default=d.sigma,
                    help="std of the target Gaussians in pixels; their blur stays in the heatmaps and so in "
-                        "the pose distribution (default: %(default)s, the paper's)")
+                        "the pose distribution; 0: one-hot targets on the pixel nearest each keypoint, "
+                        "clamped into the crop (default: %(default)s, the paper's)")
     p.add_argument("--pretrained", default=None,
                    help="local torchvision resnet18 state_dict (.pth) for the encoder; width 1 only")
     p.add_argument("--init", default=None,
@@ -158,25 +161,22 @@ def run(args: argparse.Namespace) -> int:
 
     given = _given(args)
     fields = set(TrainConfig.__dataclass_fields__)
-    try:
-        if args.recipe is not None:
-            result = _run_recipe(args, given, fields)
-            line = f"model: {result['model']}"
+    if args.recipe is not None:
+        result = _run_recipe(args, given, fields)
+        line = f"model: {result['model']}"
+    else:
+        options = {k: v for k, v in vars(args).items() if k in fields}
+        if args.quick or quick_mode():
+            config = quick_config(**{k: options[k] for k in given & fields if k != "quick"})
+            shown = ("epochs", "max_steps", "images_per_object", "batch_size", "crop_size", "width")
+            taken = {k: getattr(config, k) for k in shown if k not in given}
+            why = "--quick" if args.quick else "KIPODE_QUICK=1 or CI=true"
+            print(f"quick mode ({why}): the options given win; the others take quick mode's values: "
+                  + ", ".join(f"{k} {v}" for k, v in taken.items()), file=sys.stderr)
         else:
-            options = {k: v for k, v in vars(args).items() if k in fields}
-            if args.quick or quick_mode():
-                config = quick_config(**{k: options[k] for k in given & fields if k != "quick"})
-                shown = ("epochs", "max_steps", "images_per_object", "batch_size", "crop_size", "width")
-                taken = {k: getattr(config, k) for k in shown if k not in given}
-                why = "--quick" if args.quick else "KIPODE_QUICK=1 or CI=true"
-                print(f"quick mode ({why}): the options given win; the others take quick mode's values: "
-                      + ", ".join(f"{k} {v}" for k, v in taken.items()), file=sys.stderr)
-            else:
-                config = TrainConfig(**options)
-            result = train(config)
-            line = f"model: {result['out']}/model.pt"
-    finally:
-        distributed.shutdown()
+            config = TrainConfig(**options)
+        result = train(config)
+        line = f"model: {result['out']}/model.pt"
     if result.get("export"):
         line += f"  exported: {result['export']}"
     if distributed.context().main:

@@ -8,8 +8,8 @@ Submodules: :mod:`kipode.data.synthetic` (``write_dataset``), :mod:`kipode.data.
 """
 
 from kipode.data.bop import BopDataset, BopRecord
-from kipode.data.crops import CropDataset, crop_record, gaussian_heatmaps, target_entropy
+from kipode.data.crops import CropDataset, crop_record, gaussian_heatmaps, one_hot_heatmaps, target_entropy
 from kipode.data.synthetic import YCBV_K, write_dataset
 
-__all__ = ["BopDataset", "BopRecord", "CropDataset", "crop_record", "gaussian_heatmaps", "target_entropy",
-           "write_dataset", "YCBV_K"]
+__all__ = ["BopDataset", "BopRecord", "CropDataset", "crop_record", "gaussian_heatmaps", "one_hot_heatmaps",
+           "target_entropy", "write_dataset", "YCBV_K"]

@@ -18,6 +18,10 @@ of :mod:`kipode.data.augment`. With a rotation the crop's ``K`` is ``A @ K`` for
 Targets: channel ``i`` is an isotropic Gaussian of ``sigma`` pixels at keypoint ``i``'s
 projection, normalised to sum 1 over the crop (a softmax of ``-d^2 / (2 sigma^2)``, so a
 keypoint outside the crop puts its mass on the nearest border pixels instead of dividing by 0).
+``sigma = 0`` gives the Gaussian's limit, the paper's unregularised class (Sec. 3.2): a one-hot
+heatmap (:func:`one_hot_heatmaps`) with all the mass on the pixel nearest the keypoint, that is
+``(round(u), round(v))`` (halves rounded up) clamped into the crop, so a keypoint outside the crop
+(or on its outer half-pixel edge) lands on the nearest border pixel, as the narrow Gaussians do.
 
 Example:
     >>> import numpy as np, torch
@@ -42,8 +46,34 @@ from kipode._checks import as_tensor, check_shape
 from kipode.camera import crop_matrix
 from kipode.data.augment import photometric
 
-__all__ = ["crop_box", "crop_record", "gaussian_log_heatmaps", "gaussian_heatmaps", "target_entropy",
-           "CropDataset"]
+__all__ = ["crop_box", "crop_record", "gaussian_log_heatmaps", "gaussian_heatmaps", "one_hot_heatmaps",
+           "target_entropy", "CropDataset"]
+
+
+def _check_sigma(sigma, *, zero: bool) -> None:
+    """The one rule for a target width: a finite number of pixels, > 0 (``zero``: >= 0, 0 = one-hot)."""
+    ok = isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and math.isfinite(sigma)
+    if zero and not (ok and sigma >= 0):
+        raise ValueError(f"sigma: must be a number of pixels >= 0 (0: one-hot targets), got {sigma!r}")
+    if not zero and not (ok and sigma > 0):
+        raise ValueError(f"sigma: must be a positive number of pixels (one-hot targets, sigma = 0, have no "
+                         f"finite log; see one_hot_heatmaps), got {sigma!r}")
+
+
+def _points_2d(points_2d) -> torch.Tensor:
+    """``points_2d`` as a floating ``(*, 2)`` tensor of finite pixel coordinates (float32 for integers)."""
+    pts = as_tensor(points_2d, "points_2d")
+    if not pts.is_floating_point():
+        pts = pts.to(torch.get_default_dtype())
+    check_shape(pts, ("*", 2), "points_2d")
+    if not bool(torch.isfinite(pts).all()):
+        raise ValueError("points_2d: must be finite")
+    return pts
+
+
+def _check_size(size) -> None:
+    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+        raise ValueError(f"size: must be a positive int (pixels), got {size!r}")
 
 
 def _gaussian_log_weights_1d(x: torch.Tensor, grid: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -80,31 +110,58 @@ def gaussian_log_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Ten
         >>> h.shape, tuple(int(i) for i in divmod(int(h[0].argmax()), 8)), round(float(h.exp().sum()), 4)
         (torch.Size([1, 8, 8]), (5, 3), 1.0)
     """
-    pts = as_tensor(points_2d, "points_2d")
-    if not pts.is_floating_point():
-        pts = pts.to(torch.get_default_dtype())
-    check_shape(pts, ("*", 2), "points_2d")
-    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise ValueError(f"size: must be a positive int (pixels), got {size!r}")
-    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"sigma: must be a positive number of pixels, got {sigma!r}")
-    if not bool(torch.isfinite(pts).all()):
-        raise ValueError("points_2d: must be finite")
+    pts = _points_2d(points_2d)
+    _check_size(size)
+    _check_sigma(sigma, zero=False)
     grid = torch.arange(size, dtype=pts.dtype, device=pts.device)
     log_wu = _gaussian_log_weights_1d(pts[..., 0:1], grid, sigma)  # (*, r) over u
     log_wv = _gaussian_log_weights_1d(pts[..., 1:2], grid, sigma)  # (*, r) over v
     return log_wv[..., :, None] + log_wu[..., None, :]  # (*, r, r), [v, u]
 
 
+def one_hot_heatmaps(points_2d, size: int) -> torch.Tensor:
+    """One-hot heatmaps: all the mass on the pixel nearest each 2-D point, on a ``size x size`` grid.
+
+    The paper's ground-truth class before its Gaussian regularisation (Sec. 3.2), and the limit of
+    :func:`gaussian_heatmaps` as ``sigma -> 0``. The pixel is ``(round(u), round(v))``, halves rounded
+    up (``floor(x + 0.5)``; where the Gaussian's limit would split the mass between two pixels, this
+    picks the right / lower one), each clamped to ``0 .. size - 1``: a point outside the grid lands
+    on the nearest pixel inside it (per-axis clamping *is* the nearest grid point of a square).
+
+    Args:
+        points_2d: ``(*, 2)`` pixel coordinates ``(u, v)``, pixel centres at integers (typically
+            ``(*, N, 2)`` for N keypoints).
+        size: the side ``r`` of the heatmaps, pixels.
+
+    Returns:
+        ``(*, r, r)`` heatmaps of 0 and 1, ``[..., v, u]``, in the dtype of ``points_2d`` (float32
+        for integer input).
+
+    Example:
+        >>> h = one_hot_heatmaps(torch.tensor([[3.4, 5.6], [-2.0, 9.0]]), 8)
+        >>> [tuple(int(i) for i in divmod(int(c.argmax()), 8)) for c in h], h.sum((-1, -2)).tolist()
+        ([(6, 3), (7, 0)], [1.0, 1.0])
+    """
+    pts = _points_2d(points_2d)
+    _check_size(size)
+    nearest = torch.floor(pts + 0.5).clamp(0, size - 1).long()  # (*, 2) pixel (u, v), inside the grid
+    index = nearest[..., 1] * size + nearest[..., 0]  # (*,) flat index of [v, u]
+    out = torch.zeros((*pts.shape[:-1], size * size), dtype=pts.dtype, device=pts.device)
+    out.scatter_(-1, index[..., None], 1.0)
+    return out.reshape(*pts.shape[:-1], size, size)  # (*, r, r)
+
+
 def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
     """Gaussian heatmaps at 2-D points, each normalised to sum 1 over an ``size x size`` grid.
 
-    The training targets: the exponential of :func:`gaussian_log_heatmaps`, computed in float64.
+    The training targets: the exponential of :func:`gaussian_log_heatmaps`, computed in float64;
+    ``sigma = 0`` is the Gaussian's limit, the one-hot targets of :func:`one_hot_heatmaps` (the
+    pixel nearest the point, clamped into the grid).
 
     Args:
         points_2d: ``(*, N, 2)`` pixel coordinates ``(u, v)``, pixel centres at integers.
         size: the side ``r`` of the heatmaps.
-        sigma: the Gaussian's standard deviation in pixels.
+        sigma: the Gaussian's standard deviation in pixels, >= 0 (0: one-hot).
 
     Returns:
         ``(*, N, r, r)`` float32 heatmaps, ``heatmap[..., i, v, u]``.
@@ -113,8 +170,13 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
         >>> h = gaussian_heatmaps(torch.tensor([[3.0, 5.0]]), 8, sigma=1.0)
         >>> tuple(int(x) for x in np.unravel_index(int(h[0].argmax()), (8, 8)))
         (5, 3)
+        >>> float(gaussian_heatmaps(torch.tensor([[3.0, 5.0]]), 8, sigma=0)[0, 5, 3])
+        1.0
     """
+    _check_sigma(sigma, zero=True)
     pts = as_tensor(points_2d, "points_2d", dtype=torch.float64)
+    if sigma == 0:
+        return one_hot_heatmaps(pts, size).to(torch.float32)
     return gaussian_log_heatmaps(pts, size, sigma).exp().to(torch.float32)
 
 
@@ -125,10 +187,10 @@ def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) ->
     keypoint falls inside its pixel and tends to 0 (one pixel holds all the mass) as ``sigma`` shrinks;
     the continuous ``log(2 pi e sigma^2)`` is only right for ``sigma`` of about 0.5 px and more (and
     is negative below 0.24 px). This averages the exact entropy over keypoints placed uniformly
-    inside a pixel, far from the crop's border.
+    inside a pixel, far from the crop's border. ``sigma = 0`` (one-hot targets) gives exactly 0.
 
     Args:
-        sigma: the Gaussian's standard deviation in pixels (> 0).
+        sigma: the Gaussian's standard deviation in pixels (>= 0; 0: one-hot).
         n_keypoints: N; the targets of N keypoints hold N times the entropy of one.
         samples: sub-pixel offsets per axis averaged over (midpoint rule).
 
@@ -142,12 +204,13 @@ def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) ->
         >>> round(target_entropy(0.25), 3), round(math.log(2 * math.pi * math.e * 0.25**2), 3)
         (0.411, 0.065)
     """
-    if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"sigma: must be a positive number of pixels, got {sigma!r}")
+    _check_sigma(sigma, zero=True)
     if not isinstance(n_keypoints, int) or n_keypoints < 1:
         raise ValueError(f"n_keypoints: must be a positive int, got {n_keypoints!r}")
     if not isinstance(samples, int) or samples < 1:
         raise ValueError(f"samples: must be a positive int, got {samples!r}")
+    if sigma == 0:
+        return 0.0  # one pixel holds all the mass
     half = int(math.ceil(10 * sigma)) + 1  # beyond 10 sigma the weights (< e^-50 of the peak) add nothing
     g = torch.arange(-half, half + 1, dtype=torch.float64)
     offsets = (torch.arange(samples, dtype=torch.float64) + 0.5) / samples  # (S,) position inside its pixel
@@ -236,7 +299,8 @@ def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=
         bbox_obj: optional BOP box ``[x, y, w, h]`` of the whole silhouette; joined with the box of
             the projected keypoints to form the tight box.
         augment: add training augmentations (crop rotation, wider scale jitter, photometric).
-        sigma: the targets' standard deviation in crop pixels.
+        sigma: the targets' standard deviation in crop pixels; 0: one-hot targets, the pixel nearest
+            each projected keypoint clamped into the crop (:func:`one_hot_heatmaps`).
         position_noise: half-width in metres of the uniform noise of ``t_est`` on each axis.
         scale_jitter: the protocol's scale jitter (+- 5 %).
         pad: crop side relative to the tight box's longer side (1.2).
@@ -324,7 +388,7 @@ class CropDataset(Dataset):
         augment: training augmentations (see :func:`crop_record`); without, the evaluation protocol.
         seed: item ``i`` draws from ``default_rng([seed, epoch, i])``: deterministic for
             ``(seed, epoch, index)``; :meth:`set_epoch` changes the epoch (0 at first).
-        sigma, position_noise, scale_jitter: as in :func:`crop_record`.
+        sigma, position_noise, scale_jitter: as in :func:`crop_record` (``sigma = 0``: one-hot targets).
         **crop_kwargs: further keywords of :func:`crop_record` (``pad``, ``rotation_deg``, ``extra_scale``).
 
     Each item is the dict of :func:`crop_record` plus ``"obj_id"`` (int); the default collate
@@ -355,6 +419,7 @@ class CropDataset(Dataset):
         if set(crop_kwargs) - allowed:
             raise TypeError(f"CropDataset: unexpected keywords {sorted(set(crop_kwargs) - allowed)}; "
                             f"allowed: {sorted(allowed)}")
+        _check_sigma(sigma, zero=True)
         self.crop_size, self.augment, self.seed = int(crop_size), bool(augment), int(seed)
         self.sigma, self.position_noise, self.scale_jitter = sigma, position_noise, scale_jitter
         self.crop_kwargs = crop_kwargs

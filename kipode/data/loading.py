@@ -122,12 +122,6 @@ def collate(items: list[dict]) -> dict:
     return out
 
 
-def _worker_init(_worker_id: int) -> None:
-    import cv2
-
-    cv2.setNumThreads(1)  # torch already takes one thread per worker; OpenCV would take all the cores
-
-
 def make_loader(dataset: Dataset, sampler: EpochSampler, *, workers: int = 0, pin_memory: bool = False,
                 seed: int = 0) -> DataLoader:
     """The DataLoader of a run: ``sampler``'s slices of the global batches, collated, read by ``workers``
@@ -146,7 +140,7 @@ def make_loader(dataset: Dataset, sampler: EpochSampler, *, workers: int = 0, pi
     per_process = sampler.batch_size // sampler.world
     extra = {}
     if workers > 0:
-        extra = dict(persistent_workers=True, worker_init_fn=_worker_init,
-                     generator=torch.Generator().manual_seed(int(seed)))
+        # (No cv2.setNumThreads in the workers: in a process forked after OpenCV's pool ran, it hangs.)
+        extra = dict(persistent_workers=True, generator=torch.Generator().manual_seed(int(seed)))
     return DataLoader(EpochItems(dataset), batch_size=per_process, sampler=sampler, drop_last=True,
                       num_workers=workers, collate_fn=collate, pin_memory=pin_memory, **extra)
