@@ -279,6 +279,8 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
         meta = json.loads(payload["meta"])
     except (KeyError, TypeError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{path}: the metadata is missing or not valid JSON ({err})") from err
+    if isinstance(meta, dict):
+        meta.setdefault("method", "kipode")  # checkpoints written before IPDF existed are Ki-Pode's
     missing = _missing_meta(meta)
     if missing:
         raise CheckpointError(f"{path}: the metadata lacks {missing}")
