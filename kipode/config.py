@@ -158,9 +158,9 @@ class TrainConfig:
             raise ValueError(f"precision: must be one of {PRECISIONS}, got {self.precision!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps: must be a positive int or None, got {self.max_steps}")
-        from kipode.data.crops import _check_sigma  # the targets' own rule: >= 0 pixels, 0 = one-hot
+        from kipode.data.crops import check_sigma  # the targets' own rule: >= 0 pixels, 0 = one-hot
 
-        _check_sigma(self.sigma, zero=True)
+        check_sigma(self.sigma, zero=True)
         return self
 
 

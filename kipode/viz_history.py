@@ -78,8 +78,9 @@ def plot_target_ablation(result: Mapping, *, uniform: float | None = None, ax=No
 
     Args:
         result: the ablation's record, e.g. ``json.load`` of ``data/models/ablation_targets.json``:
-            ``{"targets": [{"sigma": px, "test_mean_ll": nats, "val_mean_ll": nats (optional),
-            "test_objects": {name: nats} (optional)}, ...], "uniform_ll": nats (optional)}``.
+            ``{"targets": [{"sigma": px, "test_mean_ll": nats, "test_mean_ll_se": nats (optional,
+            drawn as a bar), "val_mean_ll": nats (optional), "test_objects": {name: nats}
+            (optional)}, ...], "uniform_ll": nats (optional)}``.
         uniform: the uniform meanLL line (default: ``result["uniform_ll"]``, else ``-log(pi^2)``).
         ax: axes to draw into; a new figure by default.
         title: the axes' title (``None`` for none).
@@ -130,6 +131,11 @@ def plot_target_ablation(result: Mapping, *, uniform: float | None = None, ax=No
                 label="Gaussian targets, test")
     if hard:
         ax.plot([x_hard], [hard[0]["test_mean_ll"]], "s", color="C3", ms=7, label="one-hot targets, test")
+    se = [(x, t["test_mean_ll"], t["test_mean_ll_se"]) for x, t in points
+          if t.get("test_mean_ll_se") is not None]
+    if se:  # a LineCollection: the bars are not among ax.get_lines()
+        x_se, y_se, e_se = (np.asarray(v, dtype=float) for v in zip(*se))
+        ax.vlines(x_se, y_se - e_se, y_se + e_se, color="k", lw=1.2, label="test +- 1 standard error")
     val = [(x, t["val_mean_ll"]) for x, t in points if t.get("val_mean_ll") is not None]
     if val:
         ax.plot(*zip(*val), ls="none", marker="D", ms=5, mfc="none", color="k", label="validation")

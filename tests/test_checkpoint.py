@@ -164,7 +164,7 @@ def test_non_finite_weights_are_refused(tmp_path):
 
 def test_bad_metadata_on_save(tmp_path):
     model = _model()
-    with pytest.raises(ValueError, match=r"meta: missing keys \['keypoints'"):
+    with pytest.raises(ValueError, match=r"meta: missing keys \['crop_size', 'width', 'keypoints'"):
         save_checkpoint(tmp_path / "m.pt", model, {"objects": []})
     meta, _ = _meta(model)
     with pytest.raises(ValueError, match="JSON"):

@@ -30,7 +30,8 @@ def test_learning_curves_errors():
 
 
 ABLATION = {"uniform_ll": LOG_UNIFORM, "targets": [
-    {"sigma": 1.0, "test_mean_ll": 1.5, "val_mean_ll": 1.2, "test_objects": {"box": 1.0, "mug": 2.0}},
+    {"sigma": 1.0, "test_mean_ll": 1.5, "test_mean_ll_se": 0.1, "val_mean_ll": 1.2,
+     "test_objects": {"box": 1.0, "mug": 2.0}},
     {"sigma": 0.0, "test_mean_ll": 0.5, "val_mean_ll": 0.4, "test_objects": {"box": 0.2, "mug": 0.8}},
     {"sigma": 2.0, "test_mean_ll": 1.0, "val_mean_ll": None, "test_objects": {"box": 0.9, "mug": 1.1}},
     {"sigma": 0.5, "test_mean_ll": 1.8, "val_mean_ll": 1.7, "test_objects": {"box": 1.7, "mug": 1.9}}]}
@@ -50,6 +51,8 @@ def test_target_ablation_draws_gaussians_by_width_and_one_hot_apart():
     assert len(lines["test, per object"].get_xydata()) == 8
     assert np.allclose(lines["uniform"].get_ydata(), LOG_UNIFORM)
     assert [t.get_text() for t in ax.get_xticklabels()] == ["one-hot", "0.5", "1", "2"]
+    (bars,) = [c for c in ax.collections if c.get_label() == "test +- 1 standard error"]
+    assert np.allclose(bars.get_segments()[0], [[0, 1.4], [0, 1.6]])  # only sigma 1 has an SE
 
 
 def test_target_ablation_without_one_hot_or_objects():

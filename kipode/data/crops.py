@@ -46,11 +46,11 @@ from kipode._checks import as_tensor, check_shape
 from kipode.camera import crop_matrix
 from kipode.data.augment import photometric
 
-__all__ = ["crop_box", "crop_record", "gaussian_log_heatmaps", "gaussian_heatmaps", "one_hot_heatmaps",
-           "target_entropy", "CropDataset"]
+__all__ = ["crop_box", "crop_record", "check_sigma", "gaussian_log_heatmaps", "gaussian_heatmaps",
+           "one_hot_heatmaps", "target_entropy", "CropDataset"]
 
 
-def _check_sigma(sigma, *, zero: bool) -> None:
+def check_sigma(sigma, *, zero: bool) -> None:
     """The one rule for a target width: a finite number of pixels, > 0 (``zero``: >= 0, 0 = one-hot)."""
     ok = isinstance(sigma, (int, float)) and not isinstance(sigma, bool) and math.isfinite(sigma)
     if zero and not (ok and sigma >= 0):
@@ -112,7 +112,7 @@ def gaussian_log_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Ten
     """
     pts = _points_2d(points_2d)
     _check_size(size)
-    _check_sigma(sigma, zero=False)
+    check_sigma(sigma, zero=False)
     grid = torch.arange(size, dtype=pts.dtype, device=pts.device)
     log_wu = _gaussian_log_weights_1d(pts[..., 0:1], grid, sigma)  # (*, r) over u
     log_wv = _gaussian_log_weights_1d(pts[..., 1:2], grid, sigma)  # (*, r) over v
@@ -173,7 +173,7 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
         >>> float(gaussian_heatmaps(torch.tensor([[3.0, 5.0]]), 8, sigma=0)[0, 5, 3])
         1.0
     """
-    _check_sigma(sigma, zero=True)
+    check_sigma(sigma, zero=True)
     pts = as_tensor(points_2d, "points_2d", dtype=torch.float64)
     if sigma == 0:
         return one_hot_heatmaps(pts, size).to(torch.float32)
@@ -204,7 +204,7 @@ def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) ->
         >>> round(target_entropy(0.25), 3), round(math.log(2 * math.pi * math.e * 0.25**2), 3)
         (0.411, 0.065)
     """
-    _check_sigma(sigma, zero=True)
+    check_sigma(sigma, zero=True)
     if not isinstance(n_keypoints, int) or n_keypoints < 1:
         raise ValueError(f"n_keypoints: must be a positive int, got {n_keypoints!r}")
     if not isinstance(samples, int) or samples < 1:
@@ -419,7 +419,7 @@ class CropDataset(Dataset):
         if set(crop_kwargs) - allowed:
             raise TypeError(f"CropDataset: unexpected keywords {sorted(set(crop_kwargs) - allowed)}; "
                             f"allowed: {sorted(allowed)}")
-        _check_sigma(sigma, zero=True)
+        check_sigma(sigma, zero=True)
         self.crop_size, self.augment, self.seed = int(crop_size), bool(augment), int(seed)
         self.sigma, self.position_noise, self.scale_jitter = sigma, position_noise, scale_jitter
         self.crop_kwargs = crop_kwargs
