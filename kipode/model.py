@@ -176,6 +176,25 @@ class ObjectIndex(nn.Module):
         table[torch.tensor(self.obj_ids)] = torch.arange(len(self.obj_ids))
         self.register_buffer("table", table, persistent=False)
 
+    def for_batch(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
+        """Check a batch of crops ``(B, 3, r, r)`` (square, ``r`` a multiple of :data:`STRIDE`) and its
+        object ids (one per image, or one for all); return each image's position ``(B,)``.
+
+        Raises:
+            ShapeError: naming ``images`` or ``obj_ids``.
+        """
+        check_shape(images, (None, 3, None, None), "images")
+        B, _, H, W = images.shape
+        if H != W or H % STRIDE != 0:
+            raise ShapeError(f"images: crops must be square with a side that is a multiple of {STRIDE}, "
+                             f"got {H} x {W}")
+        rows = self(obj_ids).reshape(-1)
+        if rows.numel() == 1 and B != 1:
+            rows = rows.expand(B)
+        if rows.numel() != B:
+            raise ShapeError(f"obj_ids: expected one id per image ({B}), got {rows.numel()}")
+        return rows
+
     def forward(self, obj_ids) -> torch.Tensor:
         ids = as_tensor(obj_ids, "obj_ids").to(device=self.table.device)
         if ids.is_floating_point() or ids.dtype == torch.bool:
@@ -255,16 +274,8 @@ class KeypointUNet(nn.Module):
         return self.object_index(obj_ids)
 
     def forward(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
-        check_shape(images, (None, 3, None, None), "images")
+        blocks = self.object_index.for_batch(images, obj_ids)  # (B,)
         B, _, H, W = images.shape
-        if H != W or H % STRIDE != 0:
-            raise ShapeError(f"images: crops must be square with a side that is a multiple of {STRIDE}, "
-                             f"got {H} x {W}")
-        blocks = self.head_blocks(obj_ids).reshape(-1)
-        if blocks.numel() == 1 and B != 1:
-            blocks = blocks.expand(B)
-        if blocks.numel() != B:
-            raise ShapeError(f"obj_ids: expected one id per image ({B}), got {blocks.numel()}")
         x = (images - self.mean) / self.std
         f0, f1, f2, f3, f4 = self.encoder(x)
         full = self.full1(self.full0(x))  # (B, c64, r, r)

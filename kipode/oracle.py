@@ -94,6 +94,27 @@ def oracle_log_heatmaps(keypoints_2d, size: int, sigma: float = 1.0) -> torch.Te
     return gaussian_log_heatmaps(kp, size, sigma)  # (*, N, r, r): the training targets' Gaussian, in logs
 
 
+def _symmetric_pose(keypoints, R, t, symmetries, centre):
+    """The checked inputs of the symmetric oracle: keypoints ``(N, 3)``, ``R`` ``(3, 3)``, ``t`` ``(3,)``,
+    symmetries ``(S, 3, 3)`` (at least one) and the axes' centre ``(3,)``, all in the keypoints' dtype."""
+    kp = as_tensor(keypoints, "keypoints")
+    if not kp.is_floating_point():
+        kp = kp.to(torch.get_default_dtype())
+    check_shape(kp, (None, 3), "keypoints")
+    check_finite(kp, "keypoints")
+    Rm = as_tensor(R, "R", dtype=kp.dtype)
+    check_shape(Rm, (3, 3), "R")
+    tv = as_tensor(t, "t", dtype=kp.dtype)
+    check_shape(tv, (3,), "t")
+    S = as_tensor(symmetries, "symmetries", dtype=kp.dtype)
+    check_shape(S, (None, 3, 3), "symmetries")
+    if S.shape[0] == 0:
+        raise ValueError("symmetries: empty; pass at least the identity")
+    c = kp.new_zeros(3) if centre is None else as_tensor(centre, "centre", dtype=kp.dtype)
+    check_shape(c, (3,), "centre")
+    return kp, Rm, tv, S, c
+
+
 def symmetric_oracle_log_heatmaps(keypoints, R, t, K, symmetries, size: int, sigma: float = 1.0,
                                   centre=None) -> torch.Tensor:
     """Log-heatmaps of a perfect network that cannot tell the symmetric poses apart.
@@ -134,21 +155,7 @@ def symmetric_oracle_log_heatmaps(keypoints, R, t, K, symmetries, size: int, sig
         >>> [round(float(h[0, 16, u].exp()), 3) for u in (11, 16, 21)]  # two peaks, 5 px either side
         [0.08, 0.0, 0.08]
     """
-    kp = as_tensor(keypoints, "keypoints")
-    if not kp.is_floating_point():
-        kp = kp.to(torch.get_default_dtype())
-    check_shape(kp, (None, 3), "keypoints")
-    check_finite(kp, "keypoints")
-    Rm = as_tensor(R, "R", dtype=kp.dtype)
-    check_shape(Rm, (3, 3), "R")
-    tv = as_tensor(t, "t", dtype=kp.dtype)
-    check_shape(tv, (3,), "t")
-    S = as_tensor(symmetries, "symmetries", dtype=kp.dtype)
-    check_shape(S, (None, 3, 3), "symmetries")
-    if S.shape[0] == 0:
-        raise ValueError("symmetries: empty; pass at least the identity")
-    c = kp.new_zeros(3) if centre is None else as_tensor(centre, "centre", dtype=kp.dtype)
-    check_shape(c, (3,), "centre")
+    kp, Rm, tv, S, c = _symmetric_pose(keypoints, R, t, symmetries, centre)
     moved = (kp - c) @ S.transpose(-1, -2) + c  # (S, N, 3): S (K_i - c) + c
     uv = project(transform_points(Rm, tv, moved), K)  # (S, N, 2) crop pixels
     log_h = oracle_log_heatmaps(uv, size, sigma)  # (S, N, r, r), each channel normalised
@@ -261,21 +268,7 @@ def symmetric_oracle_distribution(keypoints, R, t, K, symmetries, size: int, rec
     from kipode.likelihood import grid_log_likelihood
     from kipode.so3 import grid_rotations, grid_spacing
 
-    kp = as_tensor(keypoints, "keypoints")
-    if not kp.is_floating_point():
-        kp = kp.to(torch.get_default_dtype())
-    check_shape(kp, (None, 3), "keypoints")
-    check_finite(kp, "keypoints")
-    Rm = as_tensor(R, "R", dtype=kp.dtype)
-    check_shape(Rm, (3, 3), "R")
-    tv = as_tensor(t, "t", dtype=kp.dtype)
-    check_shape(tv, (3,), "t")
-    S = as_tensor(symmetries, "symmetries", dtype=kp.dtype)
-    check_shape(S, (None, 3, 3), "symmetries")
-    if S.shape[0] == 0:
-        raise ValueError("symmetries: empty; pass at least the identity")
-    c = kp.new_zeros(3) if centre is None else as_tensor(centre, "centre", dtype=kp.dtype)
-    check_shape(c, (3,), "centre")
+    kp, Rm, tv, S, c = _symmetric_pose(keypoints, R, t, symmetries, centre)
     t0 = tv if t_est is None else as_tensor(t_est, "t_est", dtype=kp.dtype)
     check_shape(t0, (3,), "t_est")
     s = check_recursion(recursion)

@@ -18,6 +18,17 @@ from kipode.distribution import LOG_UNIFORM, log_density_bound
 __all__ = ["plot_history", "plot_stage_history", "plot_learning_curves", "plot_target_ablation"]
 
 
+def _finish(ax, xlabel: str, ylabel: str, title: str | None) -> None:
+    """The axes' labels, ticks, grid, legend and title in the lessons' sizes (8-10 pt)."""
+    ax.set_xlabel(xlabel, fontsize=9)
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.tick_params(labelsize=8)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+
+
 def plot_learning_curves(curves: Mapping[str, tuple[Sequence[float], Sequence[float]]], *,
                          uniform: float = LOG_UNIFORM, ax=None, xlabel: str = "training hours",
                          title: str | None = "validation meanLL against training time",
@@ -56,13 +67,7 @@ def plot_learning_curves(curves: Mapping[str, tuple[Sequence[float], Sequence[fl
                              f"got shapes {h.shape} and {m.shape}")
         ax.plot(h, m, marker="o", ms=2.5, lw=1.2, label=label)
     ax.axhline(uniform, color="0.4", ls=":", lw=1, label="uniform")
-    ax.set_xlabel(xlabel, fontsize=9)
-    ax.set_ylabel("validation meanLL (nats)", fontsize=9)
-    ax.tick_params(labelsize=8)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
+    _finish(ax, xlabel, "validation meanLL (nats)", title)
     return fig
 
 
@@ -145,13 +150,7 @@ def plot_target_ablation(result: Mapping, *, uniform: float | None = None, ax=No
     ax.set_xticks([x_hard] * bool(hard) + xs,
                   ["one-hot"] * bool(hard) + [f"{float(t['sigma']):g}" for t in gauss])
     ax.set_xlim(min(x for x, _ in points) - 0.6, max(x for x, _ in points) + 0.6)
-    ax.set_xlabel("target: one-hot, or Gaussian of sigma (px, log scale)", fontsize=9)
-    ax.set_ylabel("meanLL (nats)", fontsize=9)
-    ax.tick_params(labelsize=8)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
+    _finish(ax, "target: one-hot, or Gaussian of sigma (px, log scale)", "meanLL (nats)", title)
     return fig
 
 

@@ -47,7 +47,7 @@ from torch import nn
 from kipode._checks import ShapeError, as_tensor, check_shape
 from kipode.camera import crop_view_rotation
 from kipode.distribution import LOG_UNIFORM, RotationDistribution
-from kipode.model import IMAGENET_MEAN, IMAGENET_STD, STRIDE, ObjectIndex, ResNet18Encoder
+from kipode.model import IMAGENET_MEAN, IMAGENET_STD, ObjectIndex, ResNet18Encoder
 from kipode.so3 import check_recursion, healpix_grid, random_rotations
 
 __all__ = [
@@ -148,16 +148,7 @@ class IPDF(nn.Module):
 
     def image_features(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
         """The image's half of the first layer, ``(B, hidden)``, for images ``(B, 3, r, r)``."""
-        check_shape(images, (None, 3, None, None), "images")
-        B, _, H, W = images.shape
-        if H != W or H % STRIDE != 0:
-            raise ShapeError(f"images: crops must be square with a side that is a multiple of {STRIDE}, "
-                             f"got {H} x {W}")
-        rows = self.object_index(obj_ids).reshape(-1)
-        if rows.numel() == 1 and B != 1:
-            rows = rows.expand(B)
-        if rows.numel() != B:
-            raise ShapeError(f"obj_ids: expected one id per image ({B}), got {rows.numel()}")
+        rows = self.object_index.for_batch(images, obj_ids)  # (B,)
         feat = self.encoder((images - self.mean) / self.std)[-1].mean(dim=(-2, -1))  # (B, C)
         one_hot = nn.functional.one_hot(rows, len(self.obj_ids)).to(feat.dtype)  # (B, n_objects)
         return self.image_proj(torch.cat([feat, one_hot], dim=1))  # (B, hidden)
