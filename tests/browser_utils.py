@@ -456,6 +456,7 @@ class NotebookPage:
         cells = self.page.evaluate("""() =>
             [...document.querySelectorAll('.jp-Notebook .jp-CodeCell')].map(c => ({
                 prompt: (c.querySelector('.jp-InputPrompt') || {}).textContent || '',
+                hidden: c.querySelector('.jp-InputPlaceholder') !== null,
                 stderr: [...c.querySelectorAll(
                     '.jp-OutputArea-output[data-mime-type="application/vnd.jupyter.stderr"]')]
                     .map(o => o.innerText),
@@ -465,9 +466,12 @@ class NotebookPage:
             for i, cell in enumerate(cells, start=1) for text in cell["stderr"] if CELL_ERROR_RE.search(text)
         ]
         # Run All stops at a cell that raised; without one, a cell left behind is an error itself.
+        # A cell whose source is collapsed (the lessons' check cells) shows a placeholder and no
+        # prompt: it is judged by its output alone (a raise there shows in its stderr above).
         return raised or [
             f"code cell {i} was not executed (prompt {cell['prompt'].strip()!r})"
-            for i, cell in enumerate(cells, start=1) if not re.search(r"\[\d+\]", cell["prompt"])
+            for i, cell in enumerate(cells, start=1)
+            if not cell["hidden"] and not re.search(r"\[\d+\]", cell["prompt"])
         ]
 
     # --- widgets -------------------------------------------------------------------------------
