@@ -257,13 +257,14 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
     device = next(model.parameters()).device
     images = batch["image"].to(device, non_blocking=True).float()
     images = images.contiguous(memory_format=memory_format)  # (B, 3, r, r)
+    is_ipdf = method_of(model) == "ipdf"
     with torch.autocast(device_type=device.type, dtype=autocast_dtype or torch.float16,
                         enabled=autocast_dtype is not None):
-        if method_of(model) == "ipdf":
+        if is_ipdf:
             loss = ipdf.batch_loss(model, images, batch, queries_recursion=ipdf_queries_recursion)
         else:
             log_h = model(images, batch["obj_id"].to(device))
-    if method_of(model) != "ipdf":
+    if not is_ipdf:  # Eq. 7 outside autocast: its log-softmax stays float32
         target = batch["target"].to(device, non_blocking=True).float()  # (B, N, r, r)
         loss = heatmap_loss(log_h, target)  # the log-softmax inside runs in float32
     if not torch.isfinite(loss):
