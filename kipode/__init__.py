@@ -5,7 +5,8 @@ through them (see DESIGN.md): ``so3``, ``camera``, ``likelihood``, ``distributio
 ``keypoints``, ``rendering``, ``data``, ``model``, ``checkpoint``, ``config``, ``train``, ``recipes``
 (training recipes), ``distributed`` (kipode under torchrun), ``oracle``,
 ``cases``, ``evaluate``, ``compare``, ``calibration``, ``viz``, ``widgets``, ``cli``, and ``toy`` (the
-exactly solvable toy world of the first lessons). Equation numbers refer to Iversen, Haugaard and
+exactly solvable toy world of the first lessons), ``paper`` (the paper's figures) and ``seeds`` (the roles of
+the synthetic test seeds). Equation numbers refer to Iversen, Haugaard and
 Buch, BMVC 2022.
 
 What the notebooks use most is re-exported here, imported on first use; so is every submodule
@@ -36,7 +37,7 @@ _EXPORTS = {
 }
 _SUBMODULES = ("so3", "camera", "likelihood", "distribution", "objects", "keypoints", "rendering", "data",
                "model", "checkpoint", "config", "train", "recipes", "distributed", "oracle", "cases",
-               "evaluate", "compare", "calibration", "viz", "widgets", "cli", "toy")
+               "evaluate", "compare", "calibration", "viz", "widgets", "cli", "toy", "paper", "seeds")
 
 
 def __getattr__(name: str):
