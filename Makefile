@@ -1,9 +1,10 @@
 # kipode: two commands do all the set-up.
 #   make lab   - create .venv, install everything, start JupyterLab on notebooks/
-#   make test  - the same set-up, then lint, unit tests, notebooks (nbval) and the browser test
+#   make test  - the same set-up, then lint, unit tests, notebooks (nbval) and the browser test, in quick mode
+#   make lessons - the lessons re-executed at full size under nbval (what their committed outputs show)
 #
 # Extra JupyterLab flags:  make lab LAB_ARGS="--no-browser --port 8899"
-# Extra pytest flags:      make test PYTEST_ARGS="-x -k so3"
+# Extra pytest flags:      make test PYTEST_ARGS="-x -k so3"   (and make lessons PYTEST_ARGS="-k 07")
 
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -18,7 +19,7 @@ PYTEST_ARGS ?=
 # JupyterLab refuses to run as root without --allow-root (CI and these machines run as root).
 ROOT_FLAG := $(shell [ "$$(id -u)" = 0 ] && echo --allow-root)
 
-.PHONY: lab test venv browser clean
+.PHONY: lab test lessons venv browser clean
 
 # JupyterLab's settings for this venv: no news pop-up and no update check (both would fetch a website).
 LAB_OVERRIDES := $(VENV)/share/jupyter/lab/settings/overrides.json
@@ -50,9 +51,19 @@ test: export OMP_WAIT_POLICY ?= PASSIVE
 # Tests and notebooks time no kernels: the eager likelihood kernel spares each process (each notebook
 # kernel) a compile of tens of seconds. A test that checks the compiled path passes compile=True.
 test: export KIPODE_COMPILE ?= 0
+# Quick mode (as under CI=true): small sweeps, fewer crops, coarser pictures; `make lessons` runs the full size.
+test: export KIPODE_QUICK ?= 1
 test: $(STAMP) $(LAB_OVERRIDES) browser
 	$(PY) -m ruff check kipode tests benchmarks
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The lessons at full size (KIPODE_QUICK=0): every notebook re-executed under nbval, as its committed
+# outputs were made. Slow (notebook 07 alone takes minutes on two cores); `make test` stays quick.
+lessons: export OMP_WAIT_POLICY ?= PASSIVE
+lessons: export KIPODE_COMPILE ?= 0
+lessons: export KIPODE_QUICK = 0
+lessons: $(STAMP)
+	$(PY) -m pytest notebooks $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) build .pytest_cache
