@@ -10,7 +10,7 @@ r = 128 px heatmaps) in about 100 ms on a GTX 1080 Ti. This script times, in one
   number of threads and with one thread;
 * a callable approximation (``approx=coupled_by_hand``, Eq. 6 written as ``log_p.mean(-1)``) eager
   and compiled, and the robust one compiled, as speed ratios to the built-in's compiled path in the
-  same run (the issue's bar: a callable at least 1/3 as fast), with its agreement to the built-in
+  same run (the bar: a context-free callable at least 1/2 as fast), and the per-crop entropy weights in the fused kernel, with its agreement to the built-in
   (to 1e-5 in log density);
 * recursion 5 dense (2.4 M rotations x 121 translations) with its peak extra memory, and the
   coarse-to-fine path from recursion 3, with its log-likelihood error at the truth.
@@ -38,7 +38,8 @@ import torch  # noqa: E402
 from kipode import so3  # noqa: E402
 from kipode.camera import project, transform_points  # noqa: E402
 from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rotation_distribution  # noqa: E402
-from kipode.likelihood import MIN_LOG_PROB, grid_log_likelihood, robust, translation_grid  # noqa: E402
+from kipode.approximations import EntropyWeighted, Robust  # noqa: E402
+from kipode.likelihood import MIN_LOG_PROB, grid_log_likelihood, translation_grid  # noqa: E402
 
 N, R_PX, STEPS, EXTENT = 16, 128, 11, 0.010
 
@@ -99,20 +100,21 @@ def callable_ratios(h, kp, K, grid, t_est) -> None:
     t0 = time.perf_counter()
     run(coupled_by_hand, True)()  # compiles the callable's stage (the built-in's stage 1 is compiled already)
     t_compile = time.perf_counter() - t0
-    rb = robust(0.1)
+    rb = Robust(0.1)
+    ew = EntropyWeighted()
     t0 = time.perf_counter()
     run(rb, True)()
     t_compile_rb = time.perf_counter() - t0
     paths = [("built-in coupled, compiled", "coupled", True), ("built-in coupled, eager", "coupled", False),
              ("callable, compiled", coupled_by_hand, True), ("callable, eager", coupled_by_hand, False),
-             ("robust (callable), compiled", rb, True)]
+             ("robust (callable), compiled", rb, True), ("entropy weights (built-in), compiled", ew, True)]
     timed = {name: best_of(run(approx, c)) for name, approx, c in paths}
     base_w, base_c = timed["built-in coupled, compiled"][:2]
     print(f"\ncallable approximations ({torch.get_num_threads()} threads; first compiled call of the "
           f"callable {t_compile:.1f} s, of robust {t_compile_rb:.1f} s)")
-    print(f"{'path':<30}{'wall':>9}{'cpu':>9}{'speed / built-in compiled':>27}{'(cpu)':>7}")
+    print(f"{'path':<38}{'wall':>9}{'cpu':>9}{'speed / built-in compiled':>27}{'(cpu)':>7}")
     for name, (w, c, _) in timed.items():
-        print(f"{name:<30}{w * 1e3:>7.0f}ms{c * 1e3:>7.0f}ms{base_w / w:>27.2f}{base_c / c:>7.2f}")
+        print(f"{name:<38}{w * 1e3:>7.0f}ms{c * 1e3:>7.0f}ms{base_w / w:>27.2f}{base_c / c:>7.2f}")
 
     def gap(a, b):
         return float((normalise(timed[a][2]) - normalise(timed[b][2])).abs().max())
@@ -121,11 +123,11 @@ def callable_ratios(h, kp, K, grid, t_est) -> None:
                gap("callable, eager", "built-in coupled, eager"))
     ratio = base_w / timed["callable, compiled"][0]
     print(f"callable vs built-in: max |d log density| {diff:.1e} (bar 1e-5); the callable compiled runs at "
-          f"{ratio:.2f} x the built-in's compiled speed (bar 0.33)")
+          f"{ratio:.2f} x the built-in's compiled speed (bar 0.5)")
     if diff > 1e-5:
         raise SystemExit(f"FAILED: the callable differs from the built-in by {diff:.2e} > 1e-5")
-    if ratio < 1 / 3:
-        raise SystemExit(f"FAILED: the callable runs at {ratio:.2f} x the built-in's compiled speed (< 1/3)")
+    if ratio < 1 / 2:
+        raise SystemExit(f"FAILED: the callable runs at {ratio:.2f} x the built-in's compiled speed (< 1/2)")
 
 
 def best_of(f, repeat: int = 3) -> tuple[float, float, object]:

@@ -29,7 +29,7 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["lookup_tables", "pixel_index", "read", "grid_indices", "gather_eager", "gather_fused",
+__all__ = ["lookup_tables", "pixel_index", "read", "grid_indices", "gather_eager", "gather_fused", "weigh",
            "reduce_eager", "reduce_fused", "combine_eager", "compiled_chunk", "compiled_combine",
            "use_compile", "grid_logsumexp", "AUTO_COMPILE_POSES"]
 
@@ -128,19 +128,26 @@ def gather_fused(rows, cols, wu, wv, t00, t01, t10, t11):
     return top + wv * (bottom - top)
 
 
+def weigh(table, w):
+    """``sum_i w_i table_i``: ``w`` 0-d (``1 / tau``, one multiply after the sum) or ``(N,)`` weights."""
+    if w.dim() == 0:
+        return table.sum(-1) * w
+    return (table * w).sum(-1)
+
+
 def reduce_eager(rows, cols, wu, wv, t00, t01, t10, t11, inv_tau):
     """Stage 2, for the eager runtime (few big ops: ``index_select``, ``lerp``): ``(m,)``.
 
-    Gathers ``(m, T_y, T_x, N)`` keypoints last, sums the keypoints (Eq. 6 / Eq. 4 / tau) and
-    log-sum-exps the ``T_y * T_x`` translations.
+    Gathers ``(m, T_y, T_x, N)`` keypoints last, weighs the keypoints (Eq. 6 / Eq. 4 / tau: a 0-d
+    ``1 / tau``; per-keypoint weights ``(N,)``) and log-sum-exps the ``T_y * T_x`` translations.
     """
-    L = gather_eager(rows, cols, wu, wv, t00, t01, t10, t11).sum(-1) * inv_tau  # (m, T_y, T_x)
+    L = weigh(gather_eager(rows, cols, wu, wv, t00, t01, t10, t11), inv_tau)  # (m, T_y, T_x)
     return torch.logsumexp(L.flatten(1), -1)
 
 
 def reduce_fused(rows, cols, wu, wv, t00, t01, t10, t11, inv_tau):
     """Stage 2, written for inductor (the same maths as :func:`reduce_eager`): ``(m,)``."""
-    L = gather_fused(rows, cols, wu, wv, t00, t01, t10, t11).sum(-1) * inv_tau  # (m, T_y, T_x)
+    L = weigh(gather_fused(rows, cols, wu, wv, t00, t01, t10, t11), inv_tau)  # (m, T_y, T_x)
     return torch.logsumexp(L.flatten(1), -1)
 
 
@@ -274,8 +281,9 @@ def grid_logsumexp(Rf: torch.Tensor, geo: tuple, tables: tuple, combine, r: int,
         geo: ``(keypoints (N, 3), t_est (3,), offsets (T,), fx, fy, cx, cy)``, the last four 0-d
             tensors (new values never recompile).
         tables: the four tables of :func:`lookup_tables`.
-        combine: a 0-d tensor ``1 / tau`` (the fused built-in kernels), or a callable mapping the
-            table ``(m, T_y, T_x, N)`` to ``(m, T_y, T_x)``.
+        combine: weights for the fused built-in kernels, a 0-d ``1 / tau`` or ``(N,)`` per
+            keypoint; or a callable mapping the table ``(m, T_y, T_x, N)`` to ``(m, T_y, T_x)``
+            (compiled unless its ``compile`` attribute is ``False``).
         r: the crop side, pixels.
         bilinear: bilinear (True) or nearest (False) look-ups.
         chunk_size: rotations per chunk (``None``: about 8 M look-ups a chunk compiled, 0.5 M eager).
@@ -297,8 +305,12 @@ def grid_logsumexp(Rf: torch.Tensor, geo: tuple, tables: tuple, combine, r: int,
         m = int(chunk_size) if chunk_size is not None else \
             1 << max(0, ((1 << 23) // (n * T * T)).bit_length() - 1)
         key = (device.type, dtype, n, r, T, m, bilinear)
-        chunk = (compiled_combine(device.type, combine, key) if by_callable
-                 else compiled_chunk(device.type, key))
+        if not by_callable and combine.dim():  # per-keypoint weights: another specialisation
+            key += ("weights",)
+        if not by_callable:
+            chunk = compiled_chunk(device.type, key)
+        elif getattr(combine, "compile", True):  # a rule bound to one crop says False: eager
+            chunk = compiled_combine(device.type, combine, key)
     if chunk is None:
         m = int(chunk_size) if chunk_size is not None else max(1, (1 << 19) // (n * T * T))  # cache-friendly
         m = min(m, B)

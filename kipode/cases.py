@@ -18,34 +18,12 @@ import torch
 from tqdm.auto import tqdm
 
 from kipode._checks import as_tensor
+from kipode.metrics import EvalCase
+from kipode.model import predict_log_heatmaps
+from kipode.objects import OBJECT_NAMES, make_object, procedural_names
+from kipode.oracle import oracle_log_heatmaps, symmetric_oracle_log_heatmaps
 
 __all__ = ["EvalCase", "make_cases", "select_items"]
-
-
-@dataclass
-class EvalCase:
-    """One test crop, everything the metric needs.
-
-    Attributes:
-        name: the object's name (the results are grouped by it).
-        log_heatmaps: ``(N, r, r)`` log marginals of the keypoints.
-        keypoints: ``(N, 3)`` object-frame keypoints, metres.
-        K: ``(3, 3)`` intrinsics of the crop.
-        t_est: ``(3,)`` the position estimate the translation grid is centred on, metres.
-        R: ``(3, 3)`` the true rotation ``cam_R_obj``.
-        t: ``(3,)`` the true translation, metres.
-        symmetries: ``(S, 3, 3)`` the object's symmetries (identity first), or ``None``.
-    """
-
-    name: str
-    log_heatmaps: torch.Tensor
-    keypoints: torch.Tensor
-    K: torch.Tensor
-    t_est: torch.Tensor
-    R: torch.Tensor
-    t: torch.Tensor
-    symmetries: torch.Tensor | None = None
-
 
 
 def _item_value(item, key):
@@ -135,8 +113,6 @@ def make_cases(
     Returns:
         A list of :class:`EvalCase`, in the dataset's order.
     """
-    from kipode.objects import OBJECT_NAMES, make_object, procedural_names
-
     names = dict(procedural_names() if names is None else names)
     if symmetries is None:  # the procedural objects' own, for their own ids and names only
         symmetries = {i: make_object(n).symmetries() for i, n in names.items()
@@ -153,7 +129,6 @@ def make_cases(
         if not pending:
             return
         if model is None:
-            from kipode.oracle import oracle_log_heatmaps, symmetric_oracle_log_heatmaps
 
             heat = [oracle_log_heatmaps(p["keypoints_2d"], p["image"].shape[-1], oracle_sigma)
                     if p["obj_id"] not in mixtures else
@@ -162,7 +137,6 @@ def make_cases(
                                                   oracle_sigma, centre=mixtures[p["obj_id"]][1])
                     for p in pending]
         else:
-            from kipode.model import predict_log_heatmaps
 
             images = torch.stack([p["image"] for p in pending])
             ids = torch.tensor([p["obj_id"] for p in pending])

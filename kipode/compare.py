@@ -15,10 +15,11 @@ objects (each object counts once); coverage pools the images. Each approximation
 draws use a generator seeded with ``seed``, so the first approximation's numbers are exactly those
 of :func:`kipode.evaluate.evaluate_cases`.
 
-Approximations are anything :func:`kipode.likelihood.parse_approx` reads (names, taus, callables
-such as :func:`kipode.likelihood.robust`), and ``"calibrated"``: a tau fitted by
-:func:`kipode.calibration.fit_tau` on ``calibration_cases`` (validation crops, disjoint from the
-test cases), whose meanLL-optimal tau is then used.
+Approximations are :class:`kipode.approximations.Approximation` objects (or what
+:func:`kipode.approximations.parse_approximation` reads: names, taus, plain callables); a per-crop
+rule sees each case's :class:`kipode.approximations.CropContext`. ``"calibrated"`` is a tau fitted
+by :func:`kipode.calibration.fit_tau` on ``calibration_cases`` (validation crops, disjoint from
+the test cases): :class:`kipode.approximations.Calibrated` of that fit.
 
 Example:
     >>> import torch
@@ -56,7 +57,7 @@ from kipode.evaluate import (
     rotation_distribution_for,
     upper_bound,
 )
-from kipode.likelihood import approx_label, parse_approx
+from kipode.approximations import Calibrated, parse_approximation
 from kipode.so3 import check_recursion, grid_size
 
 __all__ = ["CALIBRATED", "ApproximationComparison", "compare_approximations", "named_approximations"]
@@ -243,11 +244,11 @@ def _exact_distribution(exact, i: int, case: EvalCase, recursion: int) -> Rotati
 
 
 def named_approximations(approximations) -> dict[str, object]:
-    """Name -> parsed approximation, in the order given; ``"calibrated"`` stays a name to be fitted.
+    """Name -> approximation object, in the order given; ``"calibrated"`` stays a name to be fitted.
 
     The one reading of a list of approximations (:func:`compare_approximations` and the command
-    line's ``--approx``): each is parsed by :func:`kipode.likelihood.parse_approx` and named by
-    :func:`kipode.likelihood.approx_label`.
+    line's ``--approx``): each is read by :func:`kipode.approximations.parse_approximation` and
+    named by its ``name``.
 
     Raises:
         ValueError: an empty list, a bad approximation (naming ``approx``) or one given twice.
@@ -265,8 +266,8 @@ def named_approximations(approximations) -> dict[str, object]:
         if isinstance(a, str) and a.strip().lower() == CALIBRATED:
             name, spec = CALIBRATED, CALIBRATED
         else:
-            spec = parse_approx(a)
-            name = approx_label(spec)
+            spec = parse_approximation(a)
+            name = spec.name
         if name in named:
             raise ValueError(f"approx: {name!r} is given twice; each approximation once")
         named[name] = spec
@@ -293,8 +294,9 @@ def compare_approximations(
 
     Args:
         cases: the test crops (:class:`kipode.cases.EvalCase`).
-        approximations: anything :func:`kipode.likelihood.parse_approx` reads (``"coupled"``,
-            ``"independent"``, a tau, ``"robust"``, a callable), and ``"calibrated"``.
+        approximations: :class:`kipode.approximations.Approximation` objects, or what
+            :func:`kipode.approximations.parse_approximation` reads (``"coupled"``, a tau,
+            ``"robust"``, a callable), and ``"calibrated"``.
         recursion: HEALPix level of the grid (coarse-to-fine above ``dense_max``).
         exact: ``None``, or the exact answer of each case: a sequence (or a mapping by case index)
             of :class:`kipode.distribution.RotationDistribution` on this recursion's grid or of
@@ -342,10 +344,11 @@ def compare_approximations(
                                  "validation crops disjoint from the test crops")
             fit = fit_tau(calibration_cases, taus=taus, recursion=recursion, levels=lv, seed=seed,
                           true_position=true_position, translation_steps=translation_steps, progress=progress)
-            spec = tau = fit.tau_mean_ll
+            spec = Calibrated(fit)
+            tau = spec.tau
             out.calibration, out.calibration_cases = fit, len(calibration_cases)
-        else:
-            tau = spec if isinstance(spec, float) else getattr(spec, "tau", None) if callable(spec) else None
+        else:  # the tau it carries, where it has one (Tau, a Robust with a tau); else null
+            tau = getattr(spec, "tau", None)
             tau = float(tau) if isinstance(tau, (int, float)) and not isinstance(tau, bool) else None
         specs[name] = spec
         out.taus[name] = tau

@@ -4,7 +4,7 @@ The scheme (the paper's experiments): the rotation grid is the HEALPix grid at `
 (:func:`kipode.so3.healpix_grid`, ``M = 72 * 8**s`` cells of volume ``pi**2 / M``); the
 translation grid is ``T x T`` points ``t_est + (dx, dy, 0)`` in the image plane (11 x 11 over
 10 mm x 10 mm). Every one of the ``M * T**2`` poses gets the unnormalised log-likelihood of
-Eq. 6 (or Eq. 4, a tau, or any callable approximation; :mod:`kipode.likelihood`); masses are
+Eq. 6 (or Eq. 4, a tau, or any approximation of :mod:`kipode.approximations`); masses are
 normalised in log space over all poses, and the rotation marginal sums a rotation's masses over
 the translations:
 
@@ -35,7 +35,8 @@ import numpy as np
 import torch
 
 from kipode._checks import as_tensor, check_shape, flatten_batch_dims, is_positive_int, unflatten_batch_dims
-from kipode.likelihood import check_log_heatmaps, grid_log_likelihood
+from kipode.approximations import Approximation, CropContext, parse_approximation
+from kipode.likelihood import COUPLED, check_log_heatmaps, grid_log_likelihood
 from kipode.so3 import check_recursion, grid_rotations, grid_size, healpix_grid, nearest
 
 __all__ = [
@@ -318,7 +319,8 @@ def _check_log_density(log_density, M: int) -> torch.Tensor:
 
 
 def rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 3, translation_steps: int = 11,
-                          translation_extent: float = 0.010, approx="coupled", *, interpolation="bilinear",
+                          translation_extent: float = 0.010, approx: Approximation = COUPLED, *,
+                          interpolation="bilinear", context: CropContext | None = None,
                           chunk_size: int | None = None, compile: bool | None = None) -> RotationDistribution:
     """The rotation distribution of one crop on the HEALPix grid (section 3.3, Eq. 6).
 
@@ -330,9 +332,11 @@ def rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 3,
         recursion: HEALPix recursion of the rotation grid (``72 * 8**s`` rotations).
         translation_steps: translation grid points per image axis (11 in the paper).
         translation_extent: side of the translation grid in metres (0.010 in the paper).
-        approx: ``"coupled"`` (Eq. 6), ``"independent"`` (Eq. 4), a float tau, ``"robust"`` or a
-            callable (:class:`kipode.likelihood.Approximation`; :func:`kipode.likelihood.parse_approx`).
+        approx: an :class:`kipode.approximations.Approximation` (default Eq. 6, ``Coupled()``), or a
+            spelling :func:`kipode.approximations.parse_approximation` reads (``"independent"``, 8, ...).
         interpolation: heatmap look-up, ``"bilinear"`` or ``"nearest"``.
+        context: the crop's :class:`kipode.approximations.CropContext` for a per-crop rule (default:
+            the heatmaps, keypoints and ``K`` given).
         chunk_size, compile: passed to :func:`kipode.likelihood.grid_log_likelihood`.
 
     Returns:
@@ -350,7 +354,7 @@ def rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 3,
     h = check_log_heatmaps(log_heatmaps)
     grid = healpix_grid(s, dtype=h.dtype, device=h.device)
     ll = grid_log_likelihood(h, keypoints, grid, t_est, K, translation_steps, translation_extent, approx,
-                             interpolation, chunk_size=chunk_size, compile=compile)
+                             interpolation, context=context, chunk_size=chunk_size, compile=compile)
     log_mass = torch.log_softmax(ll.to(torch.float64), 0)  # normalise over all M * T^2 poses at once
     log_d = log_mass + (math.log(grid.shape[0]) + LOG_UNIFORM)
     return RotationDistribution(grid, log_d.to(h.dtype), log_mass.exp().to(h.dtype), s)
@@ -359,9 +363,9 @@ def rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 3,
 def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: int = 5,
                                   coarse_recursion: int = 3, keep: int | None = None,
                                   translation_steps: int = 11, translation_extent: float = 0.010,
-                                  approx="coupled", *, interpolation="bilinear",
-                                  chunk_size: int | None = None, compile: bool | None = None
-                                  ) -> RotationDistribution:
+                                  approx: Approximation = COUPLED, *, interpolation="bilinear",
+                                  context: CropContext | None = None, chunk_size: int | None = None,
+                                  compile: bool | None = None) -> RotationDistribution:
     """Coarse-to-fine: the rotation distribution down to ``recursion``, refined where the mass is.
 
     ``coarse_recursion`` is evaluated densely; at each level the ``keep`` cells of most mass among
@@ -374,7 +378,7 @@ def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: 
 
     Args:
         log_heatmaps, keypoints, K, t_est, translation_steps, translation_extent, approx,
-            interpolation, chunk_size, compile: as for :func:`rotation_distribution`.
+            interpolation, context, chunk_size, compile: as for :func:`rotation_distribution`.
         recursion: the finest level.
         coarse_recursion: the densely evaluated level, ``<= recursion``.
         keep: cells refined per level (default ``72 * 8**coarse_recursion // 8``, so that every
@@ -400,8 +404,11 @@ def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: 
     if not is_positive_int(keep):
         raise ValueError(f"keep: must be a positive int (cells refined per level), got {keep!r}")
     h = check_log_heatmaps(log_heatmaps)
+    approx = parse_approximation(approx)
+    if context is None:
+        context = CropContext(h, torch.as_tensor(keypoints), torch.as_tensor(K))
     kw = dict(translation_steps=translation_steps, translation_extent=translation_extent, approx=approx,
-              interpolation=interpolation, chunk_size=chunk_size, compile=compile)
+              interpolation=interpolation, context=context, chunk_size=chunk_size, compile=compile)
 
     cells = torch.arange(grid_size(lo), device=h.device)
     ll = grid_log_likelihood(h, keypoints, healpix_grid(lo, dtype=h.dtype, device=h.device), t_est, K, **kw)

@@ -17,7 +17,7 @@ method could do with perfect heatmaps, these stand in for the network:
   accumulated, with a small pixel blur), and :func:`pose_uncertain_oracle` turns evaluation cases
   into such cases, with the law of each, whose :meth:`TangentGaussian.distribution` is the exact
   rotation distribution on the grid that every approximation can be scored against
-  (:func:`kipode.evaluate.compare_approximations`).
+  (:func:`kipode.compare.compare_approximations`).
 
 The pose-uncertain oracle's scheme. The law is ``R = C exp([w])``, ``w ~ N(0, sigma^2 I_3)``
 (radians, ``sigma = deg`` in radians, ``exp`` of a rotation vector in the object frame). Its
@@ -48,7 +48,20 @@ import torch
 from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims, unflatten_batch_dims
 from kipode.camera import project, transform_points
 from kipode.data.crops import gaussian_log_heatmaps
-from kipode.so3 import check_recursion, geodesic_distance, grid_size, healpix_grid, rotvec_to_rotmat
+from kipode.distribution import RotationDistribution
+from kipode.likelihood import grid_log_likelihood
+from kipode.metrics import EvalCase
+from kipode.so3 import (
+    check_recursion,
+    children,
+    geodesic_distance,
+    grid_rotations,
+    grid_size,
+    grid_spacing,
+    healpix_grid,
+    random_rotations,
+    rotvec_to_rotmat,
+)
 
 __all__ = ["centred_cases", "oracle_log_heatmaps", "symmetric_oracle_log_heatmaps", "symmetry_mixtures",
            "symmetric_oracle_distribution",
@@ -190,7 +203,6 @@ def _cells_near(recursion: int, centres: torch.Tensor, reach: float) -> tuple[to
     level's spacings of it (a child within one spacing of its parent, :func:`kipode.so3.grid_spacing`,
     and the spacings halve). Returns two ``(P,)`` int64 tensors: cell indices and centre indices.
     """
-    from kipode.so3 import children, grid_rotations, grid_spacing
 
     cand = torch.arange(grid_size(0))
     for s in range(recursion + 1):
@@ -264,9 +276,6 @@ def symmetric_oracle_distribution(keypoints, R, t, K, symmetries, size: int, rec
     """
     import warnings
 
-    from kipode.distribution import RotationDistribution
-    from kipode.likelihood import grid_log_likelihood
-    from kipode.so3 import grid_rotations, grid_spacing
 
     kp, Rm, tv, S, c = _symmetric_pose(keypoints, R, t, symmetries, centre)
     t0 = tv if t_est is None else as_tensor(t_est, "t_est", dtype=kp.dtype)
@@ -402,7 +411,6 @@ class TangentGaussian:
         alone would be too sharp where the law is no wider than a cell (its 0.9 regions held
         the truth 85 % of the time at 10 degrees on recursion 2; the averages hold it 90 %).
         """
-        from kipode.distribution import RotationDistribution
 
         s = check_recursion(recursion)
         deep = max(s, min(s + 2, _EXACT_MAX_RECURSION))
@@ -521,7 +529,7 @@ def pose_uncertain_oracle(cases: Sequence, deg: float, *, samples: int = 50_000,
     position estimate set to the true position (the oracle knows it). The draws of case ``i``
     come from a generator seeded with ``(seed, i)``. ``law.distribution(recursion)`` is the exact
     answer to score approximations against (``exact=`` of
-    :func:`kipode.evaluate.compare_approximations`).
+    :func:`kipode.compare.compare_approximations`).
 
     Args:
         cases: evaluation cases (``kipode.cases.EvalCase``: their keypoints, K, R, t are used,
@@ -586,8 +594,6 @@ def centred_cases(keypoints, n_per_object: int, *, size: int = 64, span: float =
     Returns:
         A list of ``kipode.cases.EvalCase``, object after object, float64 poses.
     """
-    from kipode.cases import EvalCase
-    from kipode.so3 import random_rotations
 
     if isinstance(n_per_object, bool) or not isinstance(n_per_object, int) or n_per_object < 1:
         raise ValueError(f"n_per_object: must be a positive int, got {n_per_object!r}")

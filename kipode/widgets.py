@@ -347,9 +347,9 @@ class ExplorerSession:
         Raises:
             ValueError: naming ``index``, ``approx`` or ``recursion``.
         """
-        from kipode.likelihood import parse_approx
+        from kipode.approximations import parse_approximation
 
-        key = (self._check_index(index), parse_approx(approx), _check_recursion(recursion))
+        key = (self._check_index(index), parse_approximation(approx), _check_recursion(recursion))
         return self.distribution_cache.get(key, lambda: self._make_distribution(*key))
 
     def _make_distribution(self, index: int, approx, recursion: int):
@@ -395,11 +395,11 @@ class ExplorerSession:
             ValueError: naming ``index``, ``approx``, ``recursion``, ``rx``, ``ry`` or ``rz``.
         """
         from kipode.distribution import LOG_UNIFORM, log_density_bound
-        from kipode.likelihood import approx_label, parse_approx
+        from kipode.approximations import parse_approximation
         from kipode.likelihood import per_keypoint_log_likelihood as per_keypoint
         from kipode.likelihood import pose_log_likelihood as pose_ll
 
-        index, approx, recursion = self._check_index(index), parse_approx(approx), _check_recursion(recursion)
+        index, approx, recursion = self._check_index(index), parse_approximation(approx), _check_recursion(recursion)
         R = self.pose(index, rx, ry, rz)
         item = self.items[index]
         oid = int(item["obj_id"])
@@ -413,7 +413,7 @@ class ExplorerSession:
         dist = self.distribution(index, approx, recursion)
         return ExplorerResult(
             index=index, obj_id=oid, object=self.object_name(oid), approx=approx,
-            approx_label=approx_label(approx), recursion=recursion, R=R, log_likelihood=total,
+            approx_label=approx.name, recursion=recursion, R=R, log_likelihood=total,
             per_keypoint=per_kp.detach().clone(), log_density=float(dist.log_likelihood(R)),
             log_density_true=float(dist.log_likelihood(R_true)), log_uniform=LOG_UNIFORM,
             log_density_bound=log_density_bound(recursion))
@@ -482,10 +482,10 @@ class ExplorerSession:
         Raises:
             ValueError: naming ``index``, ``approx`` or ``recursion``.
         """
-        from kipode.likelihood import parse_approx
+        from kipode.approximations import parse_approximation
         from kipode.viz import figure_to_png, mollweide_coordinates
 
-        key = (self._check_index(index), parse_approx(approx), _check_recursion(recursion))
+        key = (self._check_index(index), parse_approximation(approx), _check_recursion(recursion))
         dist = self.distribution(*key)
         fig, query = self._mollweide_figures.get(key, lambda: self._mollweide_figure(key, dist))
         lon, lat, _ = mollweide_coordinates(as_tensor(R, "R").double())
@@ -495,7 +495,6 @@ class ExplorerSession:
     def _mollweide_figure(self, key: tuple, dist):
         from matplotlib.figure import Figure
 
-        from kipode.likelihood import approx_label
         from kipode.viz import plot_so3_distribution
 
         index, approx, recursion = key
@@ -503,7 +502,7 @@ class ExplorerSession:
         fig = Figure(figsize=(5.6, 3.1), dpi=72)
         ax = fig.add_subplot(111, projection="mollweide")
         plot_so3_distribution(dist.grid, dist.mass, rotation_true=R_true, ax=ax,
-                              title=f"p(R | I), recursion {recursion}, {approx_label(approx)}")
+                              title=f"p(R | I), recursion {recursion}, {approx.name}")
         query = ax.scatter([0.0], [0.0], s=70, marker="x", c="black", linewidths=1.6, zorder=5)
         return fig, query
 

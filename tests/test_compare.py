@@ -17,7 +17,7 @@ import torch
 from kipode.cases import EvalCase
 from kipode.compare import ApproximationComparison, compare_approximations
 from kipode.evaluate import evaluate_cases, rotation_distribution_for, uniform_ll
-from kipode.likelihood import robust
+from kipode.approximations import Robust
 from kipode.oracle import centred_cases, oracle_log_heatmaps, pose_uncertain_oracle
 from kipode.so3 import random_rotations
 from tests.helpers import GEN, one_thread  # noqa: F401  (autouse fixture: one intra-op thread)
@@ -52,7 +52,7 @@ def _procedural_cases(n_per_object: int, seed: int, r: int = 48):
 
 def test_the_table_and_the_json_schema():
     cases = _cases()
-    res = compare_approximations(cases, ["coupled", "independent", 4.0, robust(0.05)], recursion=1,
+    res = compare_approximations(cases, ["coupled", "independent", 4.0, Robust(0.05)], recursion=1,
                                  translation_steps=3, progress=False)
     assert isinstance(res, ApproximationComparison)
     assert res.names == ["coupled", "independent", "tau=4", "robust(eps=0.05)"]
@@ -103,12 +103,40 @@ def test_kl_of_the_exact_answer_to_itself_is_zero():
     assert "KL" in res.table() and "exact" in res.table()
 
 
-def test_compare_approximations_through_kipode_evaluate():
+def test_the_comparison_lives_above_the_protocol():
+    """One direction: kipode.compare runs the protocol; the protocol forwards nothing up to it."""
     import kipode.evaluate
 
-    res = kipode.evaluate.compare_approximations(_cases(1), ["coupled"], recursion=0, translation_steps=1,
-                                                 progress=False)
+    assert not hasattr(kipode.evaluate, "compare_approximations")
+    res = compare_approximations(_cases(1), ["coupled"], recursion=0, translation_steps=1, progress=False)
     assert res.names == ["coupled"]
+
+
+def test_a_per_crop_rule_reads_the_context():
+    """A user approximation that reads ``context.log_heatmaps`` runs in the comparison, and a user
+    callable ``table.sum(-1) / 8`` gives Tau(8)'s results to 1e-5."""
+    from kipode.approximations import Approximation, Tau
+
+    seen = []
+
+    class PeakWeighted(Approximation):
+        name = "peak-weighted"
+
+        def __call__(self, table, context):
+            peak = context.log_heatmaps.flatten(1).amax(-1).exp()  # (N,) each heatmap's highest pixel
+            seen.append(context.name)
+            return (table * (peak / peak.sum())).sum(-1)
+
+    def by_eight(table):
+        return table.sum(-1) / 8
+
+    cases = _cases(2)
+    res = compare_approximations(cases, [Tau(8), by_eight, PeakWeighted()], recursion=1, translation_steps=3,
+                                 progress=False).to_json()["approximations"]
+    assert list(res) == ["tau=8", "by_eight", "peak-weighted"] and len(seen) == len(cases)
+    assert abs(res["by_eight"]["mean_ll"] - res["tau=8"]["mean_ll"]) < 1e-5
+    for obj, v in res["tau=8"]["objects"].items():
+        assert abs(res["by_eight"]["objects"][obj]["mean_ll"] - v["mean_ll"]) < 1e-5
 
 
 def test_bad_comparisons_are_named():

@@ -7,10 +7,10 @@ import torch
 from kipode import ShapeError, so3
 from kipode import _kernels as kernels
 from kipode import likelihood as lk
+from kipode.approximations import Coupled, FromCallable, Independent, Robust, Tau, parse_approximation
 from kipode.camera import project, transform_points
 from kipode.likelihood import (
     MIN_LOG_PROB,
-    approx_tau,
     grid_log_likelihood,
     out_of_crop_floor,
     per_keypoint_log_likelihood,
@@ -130,7 +130,7 @@ def test_approximations_scale_the_summed_log():
     torch.testing.assert_close(pose_log_likelihood(h, kp, R, t, K_CROP, approx=1), ind)
     torch.testing.assert_close(pose_log_likelihood(h, kp, R, t, K_CROP, approx=16.0),
                                pose_log_likelihood(h, kp, R, t, K_CROP))
-    assert approx_tau("coupled", 16) == 16.0 and approx_tau("independent", 16) == 1.0
+    assert Coupled().tau_for(16) == 16.0 and Independent().tau_for(16) == 1.0
 
 
 def test_true_pose_is_most_likely_under_perfect_heatmaps():
@@ -321,18 +321,16 @@ def test_uniform_heatmaps_give_uniform_values():
 
 
 def test_one_parser_of_approximations():
-    """``likelihood.parse_approx`` is the one reader: every spelling of a tau gives the same number,
-    and the engine and the evaluation accept the same set with the same error type."""
-    from kipode.likelihood import approx_label, parse_approx
-
-    assert parse_approx("coupled") == "coupled" and parse_approx(" Independent ") == "independent"
-    assert parse_approx("4") == parse_approx("tau=4") == parse_approx(4) == approx_tau("tau=4", 16) == 4.0
-    assert approx_label("8") == "tau=8" and approx_label("coupled") == "coupled"
+    """``approximations.parse_approximation`` is the one reader: every spelling of a tau gives the
+    same Tau, and the engine and the evaluation accept the same set with the same error type."""
+    assert parse_approximation("coupled") == Coupled() and parse_approximation(" Independent ") == Independent()
+    assert parse_approximation("4") == parse_approximation("tau=4") == parse_approximation(4) == Tau(4)
+    assert parse_approximation("8").name == "tau=8" and parse_approximation("coupled").name == "coupled"
+    a = Tau(8)
+    assert parse_approximation(a) is a  # objects pass through: parsed once, at the edge
     for bad in ("mixed", "0", "tau=-1", float("nan"), True, None):
         with pytest.raises(ValueError, match="approx"):
-            parse_approx(bad)
-        with pytest.raises(ValueError, match="approx"):
-            approx_tau(bad, 16)
+            parse_approximation(bad)
 
 
 # ----------------------------------------------------------------------------- callable approximations
@@ -388,7 +386,7 @@ def test_a_callable_on_the_grid_equals_every_pose_evaluated_and_the_skew_path():
     h = smooth_random_log_heatmaps(16)
     kp = object_keypoints()
     R = so3.random_rotations(50, generator=GEN(22), dtype=torch.float64)
-    rb = lk.robust(0.2)
+    rb = Robust(0.2)
     fast = grid_log_likelihood(h, kp, R, T_OBJ, K_CROP, 3, 0.002, approx=rb, chunk_size=7)
     naive = torch.logsumexp(pose_log_likelihood(h, kp, R[:, None], translation_grid(T_OBJ, 3, 0.002), K_CROP,
                                                 approx=rb), -1)
@@ -427,24 +425,24 @@ def test_the_compiled_path_runs_a_callable_like_the_builtin(recwarn):
 
 def test_robust_formula_and_its_bound():
     log_p = torch.tensor([[-3.0, -4.0, -5.0, -200.0]], dtype=torch.float64)
-    rb = lk.robust(0.1, r=32)
+    rb = Robust(0.1, r=32)
     want = torch.log(0.9 * log_p.exp() + 0.1 / 32**2).mean(-1)
     torch.testing.assert_close(rb(log_p), want)
     # one keypoint far off costs at most -log(eps / r^2) / N beyond the others
     assert float(rb(log_p)) >= float(rb(log_p[:, :3]) * 3 / 4) + math.log(0.1 / 32**2) / 4 - 1e-12
-    torch.testing.assert_close(lk.robust(0.1, r=32, tau=2)(log_p), want * 4 / 2)
+    torch.testing.assert_close(Robust(0.1, r=32, tau=2)(log_p), want * 4 / 2)
     # the engine binds the crop side: robust() on r x r heatmaps is robust(r=r)
     h = smooth_random_log_heatmaps(16)
     R, t = random_poses(10, seed=24)
     torch.testing.assert_close(pose_log_likelihood(h, object_keypoints(), R, t, K_CROP, approx="robust"),
                                pose_log_likelihood(h, object_keypoints(), R, t, K_CROP,
-                                                   approx=lk.robust(r=R_CROP)))
-    assert lk.robust().for_crop(64) == lk.robust(r=64) and lk.robust(r=8).for_crop(64).r == 8
+                                                   approx=Robust(r=R_CROP)))
+    assert Robust().for_crop(64) == Robust(r=64) and Robust(r=8).for_crop(64).r == 8
     with pytest.raises(ValueError, match="approx: robust needs the crop side"):
-        lk.robust()(log_p)
+        Robust()(log_p)
     for bad in (dict(eps=0.0), dict(eps=1.0), dict(eps=True), dict(r=1), dict(tau=0.0), dict(tau="x")):
         with pytest.raises(ValueError, match="approx"):
-            lk.robust(**bad)
+            Robust(**bad)
 
 
 def test_robust_keeps_a_pose_that_one_wrong_keypoint_would_veto():
@@ -466,8 +464,8 @@ def test_robust_keeps_a_pose_that_one_wrong_keypoint_would_veto():
 
 
 def test_approximation_labels_and_parsing_of_callables():
-    assert lk.approx_label(coupled_by_hand) == "coupled_by_hand"
-    assert lk.approx_label(lambda p: p.sum(-1)) == "<lambda>"
+    assert parse_approximation(coupled_by_hand).name == "coupled_by_hand"
+    assert parse_approximation(lambda p: p.sum(-1)).name == "<lambda>"
 
     class Named:
         name = "mine"
@@ -476,17 +474,16 @@ def test_approximation_labels_and_parsing_of_callables():
             return log_p.mean(-1)
 
     named = Named()
-    assert lk.approx_label(named) == "mine" and lk.parse_approx(named) is named
-    assert lk.approx_label("robust") == "robust" and lk.approx_label(lk.robust(0.05)) == "robust(eps=0.05)"
-    assert lk.parse_approx(coupled_by_hand) is coupled_by_hand
-    assert isinstance(lk.parse_approx("Robust"), lk.Robust)
-    with pytest.raises(ValueError, match="approx: the callable 'coupled_by_hand' has no tau"):
-        approx_tau(coupled_by_hand, 16)
+    adapted = parse_approximation(named)
+    assert isinstance(adapted, FromCallable) and adapted.name == "mine" and adapted.fn is named
+    assert parse_approximation("robust").name == "robust" and Robust(0.05).name == "robust(eps=0.05)"
+    assert parse_approximation(coupled_by_hand) == parse_approximation(coupled_by_hand)  # one compiled stage
+    assert isinstance(parse_approximation("Robust"), Robust)
     with pytest.raises(ValueError, match="approx: 'calibrated' is a tau fitted on validation crops"):
-        lk.parse_approx("calibrated")
+        parse_approximation("calibrated")
     for bad in (object(), Named, [1.0], torch.tensor(2.0)):  # not callable, a class, a list, a tensor
         with pytest.raises(ValueError, match="approx"):
-            lk.parse_approx(bad)
+            parse_approximation(bad)
 
 
 BAD_CALLABLES = [

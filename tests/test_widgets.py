@@ -8,6 +8,7 @@ import torch
 
 from kipode.camera import project, transform_points
 from kipode.distribution import LOG_UNIFORM, log_density_bound
+from kipode.approximations import Coupled, parse_approximation
 from kipode.likelihood import pose_log_likelihood
 from kipode.so3 import random_rotations
 from kipode.widgets import CACHE_SIZE, ExplorerResult, ExplorerSession, PoseExplorer, offset_rotation
@@ -231,12 +232,13 @@ def test_session_cache_is_bounded_and_returns_the_same_object(session):
         session.distribution(*q)
         assert len(cache) <= CACHE_SIZE
     assert len(cache) == CACHE_SIZE
-    assert cache.keys() == queries[-CACHE_SIZE:]  # least recently used first
-    assert (0, "coupled", 1) not in cache  # dropped, so made again
+    assert cache.keys() == [(i, parse_approximation(a), s) for i, a, s in queries[-CACHE_SIZE:]]  # LRU first
+    assert (0, Coupled(), 1) not in cache  # dropped, so made again
     assert session.distribution(0, "coupled", 1) is not first
     last = session.distribution(*queries[-1])
     session.distribution(*queries[-2])  # a hit refreshes its key ...
-    assert cache.keys()[-1] == queries[-2] and session.distribution(*queries[-1]) is last
+    assert cache.keys()[-1] == (queries[-2][0], parse_approximation(queries[-2][1]), queries[-2][2])
+    assert session.distribution(*queries[-1]) is last
     for q in [(i, 2.0, 1) for i in range(4)]:  # ... and the Mollweide figures are bounded alike
         session.mollweide_png(*q, session.pose(q[0]))
     assert len(session._mollweide_figures) == CACHE_SIZE and len(cache) == CACHE_SIZE
@@ -271,7 +273,7 @@ def test_zero_offset_is_the_true_pose(session):
     logh, kp = session.log_heatmaps(1), session.keypoints[item["obj_id"]]
     expected = pose_log_likelihood(logh, kp, item["R"].double(), item["t"].double(), item["K"].double())
     assert r.log_likelihood == pytest.approx(float(expected), abs=1e-9)
-    assert (r.index, r.obj_id, r.object, r.approx, r.approx_label, r.recursion) == (1, 1, "box", "coupled",
+    assert (r.index, r.obj_id, r.object, r.approx, r.approx_label, r.recursion) == (1, 1, "box", Coupled(),
                                                                                      "coupled", 1)
     assert r.per_keypoint.shape == (8,)
     assert r.log_uniform == LOG_UNIFORM and r.log_density_bound == log_density_bound(1)

@@ -1,7 +1,7 @@
 """``python -m kipode evaluate``: the paper's protocol on a model or the oracle (:mod:`kipode.evaluate`).
 
 Several approximations (``--approx coupled independent 8 calibrated robust``) re-score the same
-heatmaps side by side (:func:`kipode.evaluate.compare_approximations`); the first one's numbers
+heatmaps side by side (:func:`kipode.compare.compare_approximations`); the first one's numbers
 are the command's single-approximation fields. ``calibrated`` fits tau on validation crops: the
 next ``--calibration-images`` instances of each object in the same split, after the test ones.
 ``--oracle-pose-noise DEG`` draws the pose-uncertain oracle's heatmaps (:mod:`kipode.oracle`; true
