@@ -39,7 +39,10 @@ from typing import Any
 
 import torch
 
+from kipode import __version__
 from kipode._io import atomic_path, atomic_write_text
+from kipode.baselines.ipdf import IPDF
+from kipode.data.crops import target_entropy
 from kipode.model import KeypointUNet
 
 __all__ = [
@@ -112,8 +115,6 @@ def model_metadata(model, keypoints: dict | None, *, crop_size: int, names: dict
     """
     names = names or {}
     objects = [{"name": str(names.get(i, f"obj_{i:06d}")), "obj_id": int(i)} for i in model.obj_ids]
-    from kipode import __version__
-
     if getattr(model, "method", "kipode") == "ipdf":
         meta = {"method": "ipdf", "objects": objects, "crop_size": int(crop_size), "width": model.width,
                 "ipdf": model.config(), "kipode_version": __version__, "torch_version": torch.__version__}
@@ -321,8 +322,6 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
     try:
         obj_ids = [int(o["obj_id"]) for o in meta["objects"]]
         if ipdf:
-            from kipode.baselines.ipdf import IPDF
-
             model = IPDF(obj_ids, **dict(meta["ipdf"], width=float(meta["width"])))
         else:
             model = KeypointUNet(obj_ids, int(meta["n_keypoints"]), width=float(meta["width"]))
@@ -460,7 +459,6 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
     Returns:
         ``dst``.
     """
-    from kipode.data.crops import target_entropy
     from kipode.viz_history import plot_history
 
     dst = Path(dst)

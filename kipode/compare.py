@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
+from kipode.approximations import Calibrated, parse_approximation
 from kipode.calibration import DEFAULT_LEVELS, TauFit, check_levels, fit_tau, level_key, skip_credible_draws
 from kipode.distributed import shard as shard_of
 from kipode.distribution import LOG_UNIFORM, RotationDistribution, kl_divergence
@@ -57,7 +58,6 @@ from kipode.evaluate import (
     rotation_distribution_for,
     upper_bound,
 )
-from kipode.approximations import Calibrated, parse_approximation
 from kipode.so3 import check_recursion, grid_size
 
 __all__ = ["CALIBRATED", "ApproximationComparison", "compare_approximations", "named_approximations"]

@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from kipode.data.crops import check_sigma
+
 __all__ = ["TrainConfig", "quick_config", "PRECISIONS", "METHODS"]
 
 #: The values of ``TrainConfig.precision``.
@@ -53,6 +55,8 @@ class TrainConfig:
         workers: DataLoader worker processes reading the crops (0: this process); the items are
             seeded, so the batches are the same for any number.
         augment: the paper's training augmentations.
+        cutout: with ``augment``, the probability that a crop gets coarse dropout (a few rectangles
+            painted over, :func:`kipode.data.augment.coarse_dropout`): occlusion the renders lack.
         n_keypoints: keypoints per object (paper: 16).
         sigma: standard deviation of the target Gaussians in pixels (paper: 1). Its blur stays in the
             heatmaps and so in the pose distribution. 0: one-hot targets, all the mass on the pixel
@@ -105,6 +109,7 @@ class TrainConfig:
     threads: int | None = None
     workers: int = 0
     augment: bool = True
+    cutout: float = 0.0
     n_keypoints: int = 16
     sigma: float = 1.0
     pretrained: str | None = None
@@ -158,7 +163,6 @@ class TrainConfig:
             raise ValueError(f"precision: must be one of {PRECISIONS}, got {self.precision!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps: must be a positive int or None, got {self.max_steps}")
-        from kipode.data.crops import check_sigma  # the targets' own rule: >= 0 pixels, 0 = one-hot
 
         check_sigma(self.sigma, zero=True)
         return self

@@ -37,7 +37,7 @@ import torch
 from kipode._checks import as_tensor, check_shape, flatten_batch_dims, is_positive_int, unflatten_batch_dims
 from kipode.approximations import Approximation, CropContext, parse_approximation
 from kipode.likelihood import COUPLED, check_log_heatmaps, grid_log_likelihood
-from kipode.so3 import check_recursion, grid_rotations, grid_size, healpix_grid, nearest
+from kipode.so3 import check_recursion, grid_recursion, grid_rotations, grid_size, healpix_grid, nearest
 
 __all__ = [
     "LOG_UNIFORM",
@@ -171,7 +171,6 @@ class RotationDistribution:
             if G.shape[0] == 0:
                 raise ValueError("grid: empty")
             ld = _check_log_density(log_density, G.shape[0])
-            from kipode.so3 import grid_recursion
 
             s = grid_recursion(G)
         ld = ld.to(dtype=G.dtype, device=G.device)

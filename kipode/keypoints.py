@@ -18,6 +18,8 @@ import numpy as np
 import torch
 import trimesh
 
+from kipode.objects import default_objects
+
 __all__ = ["farthest_point_sampling", "sample_surface", "object_keypoints", "default_keypoints"]
 
 
@@ -100,6 +102,4 @@ def default_keypoints(n: int = 16, seed: int = 0) -> dict[int, torch.Tensor]:
         >>> sorted(kp), tuple(kp[1].shape), kp[1].dtype
         ([1, 2, 3, 4, 5], (16, 3), torch.float32)
     """
-    from kipode.objects import default_objects
-
     return object_keypoints(default_objects(), n=n, seed=seed)

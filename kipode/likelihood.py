@@ -50,6 +50,7 @@ cannot be traced).
 from __future__ import annotations
 
 import math
+
 import numpy as np
 import torch
 

@@ -45,6 +45,7 @@ import torch
 import trimesh
 from PIL import Image, ImageDraw, ImageFont
 
+
 __all__ = [
     "OBJECT_NAMES",
     "ObjectModel",
@@ -569,13 +570,13 @@ def load_bop_objects(models_dir, *, names: dict[int, str] | None = None, obj_ids
         FileNotFoundError: no ``models_info.json`` or a missing mesh, naming the file.
         ValueError: a malformed ``models_info.json`` entry, or ``obj_ids`` it does not list.
     """
-    from kipode.data.bop_io import read_json
-
     folder = Path(models_dir)
     info_path = folder / "models_info.json"
     if not info_path.is_file():
         raise FileNotFoundError(f"{info_path}: not found; a BOP models folder holds models_info.json and "
                                 "obj_XXXXXX.ply files")
+    from kipode.data.bop_io import read_json  # here: kipode.data's package imports this module
+
     raw = read_json(info_path)
     if not isinstance(raw, dict) or not all(str(k).isdigit() and isinstance(v, dict) for k, v in raw.items()):
         raise ValueError(f"{info_path}: expected a JSON object mapping obj_id to a dict")

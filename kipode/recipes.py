@@ -76,8 +76,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from kipode import distributed
+from kipode._env import quick_mode
 from kipode._io import atomic_write_text
+from kipode.checkpoint import export_model
 from kipode.config import TrainConfig
+from kipode.data.bop import lmo_root
+from kipode.data.render_config import RenderConfig, render_dataset
+from kipode.history import join_histories
+from kipode.train import train
 
 try:
     import tomllib
@@ -254,8 +260,6 @@ def _placeholders(value, out: Path):
     if not isinstance(value, str) or "{" not in value:
         return value
     if "{lmo}" in value:
-        from kipode.data.bop import lmo_root
-
         value = value.replace("{lmo}", str(lmo_root(required=True)))
     return value.replace("{out}", str(out)).replace("{repo}", str(RECIPES_DIR.parent))
 
@@ -270,17 +274,12 @@ def _stage_config(stage: Stage, recipe: Recipe, out: Path, overrides: Mapping) -
 
 
 def _render(options: Mapping, out: Path, progress: bool) -> None:
-    from kipode.cli import build_parser
-    from kipode.cli import render as render_cli
-
-    args = build_parser().parse_args(["render", "--out", "x"])
-    args.progress = progress
-    for key, value in options.items():
-        if not hasattr(args, key) or key == "command":
-            valid = sorted(k for k in vars(args) if k != "command")
-            raise ValueError(f"[[render]]: unknown option {key!r}; the options of `kipode render`: {valid}")
-        setattr(args, key, _placeholders(value, out))
-    render_cli.run(args)
+    valid = [f.name for f in dataclasses.fields(RenderConfig)]
+    for key in options:
+        if key not in valid:
+            raise ValueError(f"[[render]]: unknown option {key!r}; the options of `kipode render`: {sorted(valid)}")
+    values = {k: _placeholders(v, out) for k, v in options.items()}
+    render_dataset(RenderConfig(**{"progress": progress, **values}))
 
 
 def _marker(path: Path) -> dict | None:
@@ -297,8 +296,6 @@ def _link_data(stage_dir: Path, out: Path) -> None:
 
 
 def _write_records(recipe: Recipe, out: Path, done: list[Stage], plot: bool) -> dict | None:
-    from kipode.history import join_histories
-
     groups: dict[str, list[Stage]] = {}
     for s in done:
         groups.setdefault(s.group, []).append(s)
@@ -352,9 +349,6 @@ def run_recipe(recipe: Recipe | str | Path, out: str | Path, *, overrides: Mappi
     """
     from tqdm.auto import tqdm
 
-    from kipode._env import quick_mode
-    from kipode.checkpoint import export_model
-    from kipode.train import train
 
     if not isinstance(recipe, Recipe):
         recipe = load_recipe(recipe)

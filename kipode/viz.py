@@ -37,6 +37,7 @@ from matplotlib.figure import Figure
 
 from kipode._checks import as_tensor, check_finite, check_shape
 from kipode.calibration import check_levels
+from kipode.camera import project, transform_points
 from kipode.distribution import LOG_UNIFORM, log_density_bound
 
 __all__ = [
@@ -256,7 +257,6 @@ def plot_annotations(
     """
     from matplotlib.patches import Rectangle
 
-    from kipode.camera import project, transform_points
 
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[-1] != 3:

@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
+from kipode._io import atomic_path
 from kipode.distribution import LOG_UNIFORM, log_density_bound
 
 __all__ = ["plot_history", "plot_stage_history", "plot_learning_curves", "plot_target_ablation"]
@@ -175,7 +176,6 @@ def plot_history(history: Mapping, path, *, title: str = "kipode U-Net training"
     """
     from pathlib import Path
 
-    from kipode._io import atomic_path
 
     path = Path(path)
     fig = Figure(figsize=(10, 3.6), dpi=90)

@@ -52,8 +52,21 @@ from dataclasses import dataclass
 import torch
 
 from kipode._checks import as_tensor
+from kipode.approximations import parse_approximation
 from kipode.camera import project, transform_points
+from kipode.checkpoint import keypoints_from_meta, names_from_meta
+from kipode.data.bop import BopDataset
+from kipode.data.crops import CropDataset
+from kipode.data.testset import synthetic_test_set
+from kipode.distribution import LOG_UNIFORM, log_density_bound, rotation_distribution
+from kipode.keypoints import default_keypoints
+from kipode.likelihood import per_keypoint_log_likelihood as per_keypoint
+from kipode.likelihood import pose_log_likelihood as pose_ll
+from kipode.model import predict_log_heatmaps
+from kipode.objects import OBJECT_NAMES
+from kipode.oracle import oracle_log_heatmaps
 from kipode.so3 import euler_to_rotmat
+from kipode.viz import figure_to_png, mollweide_coordinates, plot_heatmaps, plot_so3_distribution
 
 __all__ = ["CACHE_SIZE", "RECURSIONS", "ExplorerResult", "ExplorerSession", "PoseExplorer", "offset_rotation"]
 
@@ -225,10 +238,6 @@ class ExplorerSession:
                  keypoints: Mapping[int, torch.Tensor] | None = None, oracle_sigma: float = 1.5,
                  channels: Sequence[int] = (0, 1, 2), translation_steps: int = 11,
                  cache_size: int = CACHE_SIZE):
-        from kipode.checkpoint import keypoints_from_meta, names_from_meta
-        from kipode.keypoints import default_keypoints
-        from kipode.objects import OBJECT_NAMES
-
         self.model, self.meta, self.seed = model, meta, int(seed)
         self.oracle_sigma = float(oracle_sigma)
         self.channels = tuple(channels)
@@ -256,9 +265,6 @@ class ExplorerSession:
     def _load_items(self, records, images_per_object: int) -> list[dict]:
         crop_size = int(self.meta.get("crop_size", 64)) if isinstance(self.meta, Mapping) else 64
         if records is None:
-            from kipode.data.bop import BopDataset
-            from kipode.data.testset import synthetic_test_set
-
             root = synthetic_test_set(self.seed, images_per_object, progress=False)
             bop = BopDataset(root, split="test")
             records = [bop[i] for i in range(len(bop))]
@@ -267,7 +273,6 @@ class ExplorerSession:
         if n == 0:
             raise ValueError("records: no test crops to explore")
         if not isinstance(records[0], Mapping):  # BOP records: crop them with the paper's protocol
-            from kipode.data.crops import CropDataset
 
             records = CropDataset(records, self.keypoints, crop_size=crop_size, augment=False,
                                   seed=self.seed, position_noise=0.010)
@@ -319,13 +324,9 @@ class ExplorerSession:
             item = self.items[index]
             image = as_tensor(item["image"], "image").to(torch.float32)
             if self.model is None:
-                from kipode.oracle import oracle_log_heatmaps
-
                 h = oracle_log_heatmaps(as_tensor(item["keypoints_2d"], "keypoints_2d").double(),
                                         image.shape[-1], self.oracle_sigma)
             else:
-                from kipode.model import predict_log_heatmaps
-
                 h = predict_log_heatmaps(self.model, image[None], int(item["obj_id"]))[0].cpu()
             self._heatmaps[index] = h.to(torch.float32)
         return self._heatmaps[index]
@@ -347,14 +348,10 @@ class ExplorerSession:
         Raises:
             ValueError: naming ``index``, ``approx`` or ``recursion``.
         """
-        from kipode.approximations import parse_approximation
-
         key = (self._check_index(index), parse_approximation(approx), _check_recursion(recursion))
         return self.distribution_cache.get(key, lambda: self._make_distribution(*key))
 
     def _make_distribution(self, index: int, approx, recursion: int):
-        from kipode.distribution import rotation_distribution
-
         item = self.items[index]
         return rotation_distribution(
             self.log_heatmaps(index), self.keypoints[int(item["obj_id"])],
@@ -394,12 +391,8 @@ class ExplorerSession:
         Raises:
             ValueError: naming ``index``, ``approx``, ``recursion``, ``rx``, ``ry`` or ``rz``.
         """
-        from kipode.distribution import LOG_UNIFORM, log_density_bound
-        from kipode.approximations import parse_approximation
-        from kipode.likelihood import per_keypoint_log_likelihood as per_keypoint
-        from kipode.likelihood import pose_log_likelihood as pose_ll
-
-        index, approx, recursion = self._check_index(index), parse_approximation(approx), _check_recursion(recursion)
+        index, approx = self._check_index(index), parse_approximation(approx)
+        recursion = _check_recursion(recursion)
         R = self.pose(index, rx, ry, rz)
         item = self.items[index]
         oid = int(item["obj_id"])
@@ -439,8 +432,6 @@ class ExplorerSession:
             ValueError: naming ``index``.
         """
         from matplotlib.figure import Figure
-
-        from kipode.viz import figure_to_png, plot_heatmaps
 
         index = self._check_index(index)
         item = self.items[index]
@@ -482,8 +473,6 @@ class ExplorerSession:
         Raises:
             ValueError: naming ``index``, ``approx`` or ``recursion``.
         """
-        from kipode.approximations import parse_approximation
-        from kipode.viz import figure_to_png, mollweide_coordinates
 
         key = (self._check_index(index), parse_approximation(approx), _check_recursion(recursion))
         dist = self.distribution(*key)
@@ -494,8 +483,6 @@ class ExplorerSession:
 
     def _mollweide_figure(self, key: tuple, dist):
         from matplotlib.figure import Figure
-
-        from kipode.viz import plot_so3_distribution
 
         index, approx, recursion = key
         R_true = as_tensor(self.items[index]["R"], "R").double()

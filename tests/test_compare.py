@@ -14,10 +14,10 @@ import math
 import pytest
 import torch
 
+from kipode.approximations import Robust
 from kipode.cases import EvalCase
 from kipode.compare import ApproximationComparison, compare_approximations
 from kipode.evaluate import evaluate_cases, rotation_distribution_for, uniform_ll
-from kipode.approximations import Robust
 from kipode.oracle import centred_cases, oracle_log_heatmaps, pose_uncertain_oracle
 from kipode.so3 import random_rotations
 from tests.helpers import GEN, one_thread  # noqa: F401  (autouse fixture: one intra-op thread)

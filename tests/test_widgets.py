@@ -6,9 +6,9 @@ import ipywidgets as W
 import pytest
 import torch
 
+from kipode.approximations import Coupled, parse_approximation
 from kipode.camera import project, transform_points
 from kipode.distribution import LOG_UNIFORM, log_density_bound
-from kipode.approximations import Coupled, parse_approximation
 from kipode.likelihood import pose_log_likelihood
 from kipode.so3 import random_rotations
 from kipode.widgets import CACHE_SIZE, ExplorerResult, ExplorerSession, PoseExplorer, offset_rotation

@@ -47,6 +47,7 @@ from torch import nn
 from kipode._checks import ShapeError, as_tensor, check_shape
 from kipode.camera import crop_view_rotation
 from kipode.distribution import LOG_UNIFORM, RotationDistribution
+from kipode.metrics import DEFAULT_LEVELS, EvaluationResult, ObjectResult
 from kipode.model import IMAGENET_MEAN, IMAGENET_STD, ObjectIndex, ResNet18Encoder
 from kipode.so3 import check_recursion, healpix_grid, random_rotations
 
@@ -317,9 +318,6 @@ def evaluate_ipdf(model: IPDF, items: Iterable[Mapping], *, recursion: int = 3,
         the time of the network and the normalisation, all of IPDF's inference.
     """
     from tqdm.auto import tqdm
-
-    from kipode.calibration import DEFAULT_LEVELS
-    from kipode.evaluate import EvaluationResult, ObjectResult
 
     items = sorted(items, key=lambda it: int(it["obj_id"]))  # stable: the order within an object kept
     if not items:

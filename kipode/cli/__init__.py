@@ -24,6 +24,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from kipode import distributed
+
 __all__ = ["main", "build_parser", "COMMANDS"]
 
 #: The commands, in ``--help`` order; each is the module ``kipode.cli.<name>`` (imported when used,
@@ -62,7 +64,5 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     finally:
         if "torch.distributed" in sys.modules:  # under torchrun: leave the process group
-            from kipode import distributed
-
             distributed.shutdown()
 

@@ -15,6 +15,17 @@ import json
 import time
 from pathlib import Path
 
+from kipode import distributed
+from kipode.baselines.ipdf import evaluate_ipdf
+from kipode.cases import select_items
+from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
+from kipode.compare import CALIBRATED, ApproximationComparison, compare_approximations, named_approximations
+from kipode.data.bop import BopDataset, dataset_objects
+from kipode.data.crops import CropDataset
+from kipode.data.testset import synthetic_test_set
+from kipode.evaluate import make_cases
+from kipode.keypoints import object_keypoints
+from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
 from kipode.so3 import check_recursion
 
 __all__ = ["add_parser", "add_arguments", "run"]
@@ -74,8 +85,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def _crop_dataset(records, keypoints, crop_size: int, seed: int):
-    from kipode.data.crops import CropDataset
-
     return CropDataset(records, keypoints, crop_size=crop_size, augment=False, seed=seed,
                        position_noise=0.010)
 
@@ -101,10 +110,6 @@ def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, roo
               t_data: float) -> int:
     """The protocol for an IPDF checkpoint: the same crops (cut around the same keypoints as
     Ki-Pode's), grid and metric; the network's own density needs no approximation."""
-    from kipode.baselines.ipdf import evaluate_ipdf
-    from kipode.cases import select_items
-    from kipode.keypoints import object_keypoints
-
     if list(args.approx) != ["coupled"] or args.calibration_images is not None:
         raise ValueError(f"--approx, --calibration-images: {args.checkpoint} is an IPDF network, whose "
                          "density is its own; approximations of the keypoint likelihood apply to Ki-Pode "
@@ -134,20 +139,6 @@ def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, roo
 
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
-    from kipode import distributed
-    from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
-    from kipode.compare import (
-        CALIBRATED,
-        ApproximationComparison,
-        compare_approximations,
-        named_approximations,
-    )
-    from kipode.data.bop import BopDataset, dataset_objects
-    from kipode.data.testset import synthetic_test_set
-    from kipode.evaluate import make_cases
-    from kipode.keypoints import object_keypoints
-    from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
-
     progress = not args.no_progress
     approximations = list(named_approximations(args.approx).values())  # checked before any work
     check_recursion(args.recursion)

@@ -11,6 +11,12 @@ from __future__ import annotations
 
 import argparse
 
+from kipode import distributed
+from kipode._env import quick_mode
+from kipode.config import quick_config
+from kipode.recipes import RUN_OPTIONS, run_recipe
+from kipode.train import TrainConfig, train
+
 __all__ = ["add_parser", "run"]
 
 
@@ -36,8 +42,6 @@ def _given(args: argparse.Namespace) -> set[str]:
 
 
 def add_parser(sub) -> None:
-    from kipode.train import TrainConfig
-
     d = TrainConfig()
     p = sub.add_parser("train", help="train the keypoint U-Net on a BOP dataset (synthetic by default)",
                        description="Train the ResNet-18 U-Net of Ki-Pode (Eq. 7 loss) with periodic meanLL "
@@ -134,8 +138,6 @@ def _flag(field: str) -> str:
 
 
 def _run_recipe(args: argparse.Namespace, given: set[str], fields: set[str]) -> dict:
-    from kipode.recipes import RUN_OPTIONS, run_recipe
-
     if "quick" in given:
         raise ValueError("--quick, --recipe: give one of them (quick mode never shrinks a recipe; the quick "
                          "recipe is --recipe quick)")
@@ -154,10 +156,6 @@ def _run_recipe(args: argparse.Namespace, given: set[str], fields: set[str]) -> 
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from kipode import distributed
-    from kipode._env import quick_mode
-    from kipode.config import quick_config
-    from kipode.train import TrainConfig, train
 
     given = _given(args)
     fields = set(TrainConfig.__dataclass_fields__)

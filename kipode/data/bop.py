@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from kipode.data.bop_io import parse_camera, parse_pose, read_image, read_json
-from kipode.objects import ObjectModel, load_mesh
+from kipode.objects import OBJECT_NAMES, ObjectModel, load_bop_objects, load_mesh, make_object
 
 __all__ = ["BopRecord", "BopDataset", "dataset_objects", "find_models_dir", "lmo_root", "LMO_DOWNLOAD"]
 
@@ -335,8 +335,6 @@ def dataset_objects(root, *, names: dict[int, str] | None = None, obj_ids=None) 
     Returns:
         ``ObjectModel`` objects sorted by obj_id.
     """
-    from kipode.objects import OBJECT_NAMES, load_bop_objects, make_object
-
     models = find_models_dir(root)
     recorded: dict[int, str] = {}  # kipode's writer names the objects of its models folder
     if (models / "kipode_objects.json").is_file():

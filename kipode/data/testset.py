@@ -16,6 +16,10 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from kipode.data.bop import BopDataset
+from kipode.data.synthetic import default_render_workers, write_dataset
+from kipode.objects import OBJECT_NAMES, make_object
+
 __all__ = ["synthetic_test_set", "cache_root", "TEST_SEED_OFFSET"]
 
 
@@ -57,8 +61,6 @@ def synthetic_test_set(seed: int, images_per_object: int, *, objects: Sequence[s
     Returns:
         The dataset's root folder (``BopDataset(root, split="test")`` reads it).
     """
-    from kipode.objects import OBJECT_NAMES
-
     objects = list(OBJECT_NAMES if objects is None else objects)
     unknown = [o for o in objects if o not in OBJECT_NAMES]
     if unknown or not objects:
@@ -86,10 +88,6 @@ def synthetic_test_set(seed: int, images_per_object: int, *, objects: Sequence[s
 def _write_synthetic(root: Path, objects: Sequence[str], images_per_object: int, seed: int,
                      progress: bool) -> None:
     """Write test images until each object has ``images_per_object`` kept instances."""
-    from kipode.data.bop import BopDataset
-    from kipode.data.synthetic import default_render_workers, write_dataset
-    from kipode.objects import make_object
-
     models = [make_object(n) for n in objects]
     # One to three objects per image: about two in five images show a given object of five.
     n_images = math.ceil(1.3 * images_per_object * len(models) / 2.0) + 2

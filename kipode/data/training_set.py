@@ -32,7 +32,9 @@ import numpy as np
 from kipode.config import TrainConfig
 from kipode.data.bop import BopDataset, dataset_objects
 from kipode.data.crops import CropDataset
+from kipode.data.synthetic import default_render_workers, write_dataset
 from kipode.keypoints import object_keypoints
+from kipode.objects import OBJECT_NAMES, make_object
 
 __all__ = ["make_datasets", "TRAIN_SEED_OFFSET", "VAL_SEED_OFFSET"]
 
@@ -95,9 +97,6 @@ def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
         ValueError: the dataset has no usable training records.
     """
     if config.dataset == "synthetic":
-        from kipode.data.synthetic import default_render_workers, write_dataset
-        from kipode.objects import OBJECT_NAMES, make_object
-
         chosen = config.objects or list(OBJECT_NAMES)
         objs = [make_object(n) for n in chosen]
         root = Path(config.out) / "synthetic"
@@ -144,6 +143,7 @@ def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
     keypoints = object_keypoints(objs, n=config.n_keypoints, seed=0)
     train_set = CropDataset(_cached(train_records, config.cache_gb * 1e9), keypoints,
                             crop_size=config.crop_size, augment=config.augment, seed=config.seed,
+                            cutout=config.cutout,
                             sigma=config.sigma)
     val_items = []
     if config.val_images_per_object and len(val_records):
