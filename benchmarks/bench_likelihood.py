@@ -10,7 +10,8 @@ r = 128 px heatmaps) in about 100 ms on a GTX 1080 Ti. This script times, in one
   number of threads and with one thread;
 * a callable approximation (``approx=coupled_by_hand``, Eq. 6 written as ``log_p.mean(-1)``) eager
   and compiled, and the robust one compiled, as speed ratios to the built-in's compiled path in the
-  same run (the bar: a context-free callable at least 1/2 as fast), and the per-crop entropy weights in the fused kernel, with its agreement to the built-in
+  same run (the bar: a context-free callable at least 1/2 as fast), and the per-crop entropy weights
+  in the fused kernel, with its agreement to the built-in
   (to 1e-5 in log density);
 * recursion 5 dense (2.4 M rotations x 121 translations) with its peak extra memory, and the
   coarse-to-fine path from recursion 3, with its log-likelihood error at the truth.
@@ -36,9 +37,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from kipode import so3  # noqa: E402
+from kipode.approximations import EntropyWeighted, Robust  # noqa: E402
 from kipode.camera import project, transform_points  # noqa: E402
 from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rotation_distribution  # noqa: E402
-from kipode.approximations import EntropyWeighted, Robust  # noqa: E402
 from kipode.likelihood import MIN_LOG_PROB, grid_log_likelihood, translation_grid  # noqa: E402
 
 N, R_PX, STEPS, EXTENT = 16, 128, 11, 0.010

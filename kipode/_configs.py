@@ -52,7 +52,8 @@ def _base_type(tp):
     return tp
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls, *, skip: tuple[str, ...] = ()) -> argparse.ArgumentParser:
+def add_arguments(parser: argparse.ArgumentParser, cls, *,
+                  skip: tuple[str, ...] = ()) -> argparse.ArgumentParser:
     """One option per field of the dataclass ``cls`` (those in ``skip`` left out); returns ``parser``."""
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)

@@ -492,5 +492,7 @@ class EvalCase:
     visibility: torch.Tensor | None = None
 
     def context(self) -> CropContext:
-        """What a per-crop approximation may read of this crop (:class:`kipode.approximations.CropContext`)."""
-        return CropContext(self.log_heatmaps, self.keypoints, self.K, self.symmetries, self.visibility, self.name)
+        """What a per-crop approximation may read of this crop
+        (:class:`kipode.approximations.CropContext`)."""
+        return CropContext(self.log_heatmaps, self.keypoints, self.K, self.symmetries, self.visibility,
+                           self.name)

@@ -56,6 +56,7 @@ __all__ = [
     "load_imagenet_weights",
     "heatmap_cross_entropy",
     "heatmap_loss",
+    "heatmap_loss_from_logits",
     "predict_log_heatmaps",
     "count_parameters",
 ]
@@ -274,6 +275,15 @@ class KeypointUNet(nn.Module):
         return self.object_index(obj_ids)
 
     def forward(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
+        logits = self.logits(images, obj_ids)  # (B, N, r, r)
+        B, N, H, W = logits.shape
+        # log-softmax over the r*r pixels of each channel, in float32 even under mixed precision.
+        return F.log_softmax(logits.float().reshape(B, N, H * W), dim=-1).reshape(B, N, H, W)
+
+    def logits(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
+        """The head's scores before the log-softmax over pixels, ``(B, N, r, r)`` in the autocast
+        dtype: what training feeds to :func:`heatmap_loss_from_logits` (Eq. 7 without a
+        log-heatmap made and kept for the backward pass); ``forward`` is their log-softmax."""
         blocks = self.object_index.for_batch(images, obj_ids)  # (B,)
         B, _, H, W = images.shape
         x = (images - self.mean) / self.std
@@ -290,10 +300,7 @@ class KeypointUNet(nn.Module):
         N = self.n_keypoints
         weight = self.head.weight.view(len(self.obj_ids), N, -1)[blocks]  # (B, N, c64)
         bias = self.head.bias.view(len(self.obj_ids), N)[blocks]  # (B, N)
-        logits = torch.einsum("bnc,bchw->bnhw", weight.to(y.dtype), y) + bias.to(y.dtype)[..., None, None]
-        # log-softmax over the r*r pixels of each channel, in float32 even under mixed precision.
-        logits = logits.float().reshape(B, N, H * W)
-        return F.log_softmax(logits, dim=-1).reshape(B, N, H, W)
+        return torch.einsum("bnc,bchw->bnhw", weight.to(y.dtype), y) + bias.to(y.dtype)[..., None, None]
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -405,6 +412,41 @@ def heatmap_loss(log_heatmaps, target) -> torch.Tensor:
     ce = heatmap_cross_entropy(log_heatmaps, target)
     if ce.dim() != 2:
         raise ShapeError(f"log_heatmaps: expected shape (B, N, r, r), got {tuple(log_heatmaps.shape)}")
+    return ce.sum(dim=-1).mean()
+
+
+def heatmap_loss_from_logits(logits, target) -> torch.Tensor:
+    """Eq. 7 from the head's scores: :func:`heatmap_loss` of ``log_softmax(logits)``, in one pass.
+
+    With ``log p = logits - logsumexp(logits)`` over each channel's pixels,
+    ``-sum target * log p = logsumexp(logits) * sum(target) - sum(target * logits)``: no
+    ``(B, N, r, r)`` log-heatmap is made, and the backward pass is one softmax. Equal to
+    :func:`heatmap_loss` up to float rounding (about 1e-6 relative); computed in float32.
+
+    Args:
+        logits: scores ``(B, N, r, r)`` (:meth:`KeypointUNet.logits`), finite.
+        target: target heatmaps ``(B, N, r, r)``, non-negative, each channel summing to 1.
+
+    Returns:
+        A scalar tensor in nats.
+
+    Example:
+        >>> logits = torch.randn(2, 3, 8, 8)
+        >>> target = torch.softmax(torch.randn(2, 3, 64), -1).reshape(2, 3, 8, 8)
+        >>> log_h = torch.log_softmax(logits.reshape(2, 3, 64), -1).reshape(2, 3, 8, 8)
+        >>> bool(torch.isclose(heatmap_loss_from_logits(logits, target), heatmap_loss(log_h, target)))
+        True
+    """
+    logits = as_tensor(logits, "logits")
+    check_shape(logits, (None, None, None, None), "logits")
+    target = as_tensor(target, "target", dtype=torch.float32, device=logits.device)
+    if target.shape != logits.shape:
+        raise ShapeError(f"target: expected the shape of logits {tuple(logits.shape)}, "
+                         f"got {tuple(target.shape)}")
+    B, N = logits.shape[:2]
+    flat = logits.float().reshape(B, N, -1)  # (B, N, r*r)
+    t = target.reshape(B, N, -1)
+    ce = torch.logsumexp(flat, dim=-1) * t.sum(dim=-1) - (t * flat).sum(dim=-1)  # (B, N)
     return ce.sum(dim=-1).mean()
 
 

@@ -45,7 +45,6 @@ import torch
 import trimesh
 from PIL import Image, ImageDraw, ImageFont
 
-
 __all__ = [
     "OBJECT_NAMES",
     "ObjectModel",

@@ -277,7 +277,8 @@ def _render(options: Mapping, out: Path, progress: bool) -> None:
     valid = [f.name for f in dataclasses.fields(RenderConfig)]
     for key in options:
         if key not in valid:
-            raise ValueError(f"[[render]]: unknown option {key!r}; the options of `kipode render`: {sorted(valid)}")
+            raise ValueError(f"[[render]]: unknown option {key!r}; the options of `kipode render`: "
+                             f"{sorted(valid)}")
     values = {k: _placeholders(v, out) for k, v in options.items()}
     render_dataset(RenderConfig(**{"progress": progress, **values}))
 

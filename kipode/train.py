@@ -54,6 +54,7 @@ import torch
 from torch.utils.data import Dataset
 
 from kipode import distributed
+from kipode._env import keep_freed_memory
 from kipode._io import atomic_write_text
 from kipode._rng import rng_state, seed_everything, set_rng_state
 from kipode.baselines import ipdf
@@ -70,7 +71,13 @@ from kipode.config import TrainConfig, quick_config
 from kipode.data.crops import target_entropy
 from kipode.data.loading import EpochSampler, make_loader
 from kipode.data.training_set import TRAIN_SEED_OFFSET, VAL_SEED_OFFSET, make_datasets
-from kipode.model import KeypointUNet, heatmap_loss, load_imagenet_weights, predict_log_heatmaps
+from kipode.model import (
+    KeypointUNet,
+    heatmap_loss,
+    heatmap_loss_from_logits,
+    load_imagenet_weights,
+    predict_log_heatmaps,
+)
 
 __all__ = [
     "TrainConfig",
@@ -164,7 +171,10 @@ class TrainState:
         a warm-up of ``max(1, min(200, total_steps // 20))`` steps, the float16 gradient scaler
         enabled by ``use_scaler`` (CUDA only), and ``history`` as the record."""
         warmup = max(1, min(200, total_steps // 20))
-        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+        # The fused kernel updates every tensor in one pass (CPU and CUDA); the same AdamW to rounding.
+        device = next(model.parameters()).device
+        fused = True if device.type in ("cpu", "cuda") else None
+        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, fused=fused)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: _lr_factor(s, total_steps, warmup))
         scaler = torch.amp.GradScaler("cuda", enabled=use_scaler)
         return cls(model, opt, sched, scaler, total_steps, steps_per_epoch, history=history or {})
@@ -262,11 +272,13 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
                         enabled=autocast_dtype is not None):
         if is_ipdf:
             loss = ipdf.batch_loss(model, images, batch, queries_recursion=ipdf_queries_recursion)
-        else:
-            log_h = model(images, batch["obj_id"].to(device))
-    if not is_ipdf:  # Eq. 7 outside autocast: its log-softmax stays float32
+        elif model is state.model:  # one process: Eq. 7 from the head's scores, no log-heatmap kept
+            out = model.logits(images, batch["obj_id"].to(device))
+        else:  # a DDP wrapper syncs gradients only through its forward (the log-heatmaps)
+            out = model(images, batch["obj_id"].to(device))
+    if not is_ipdf:  # Eq. 7 outside autocast: the log-softmax stays float32
         target = batch["target"].to(device, non_blocking=True).float()  # (B, N, r, r)
-        loss = heatmap_loss(log_h, target)  # the log-softmax inside runs in float32
+        loss = heatmap_loss_from_logits(out, target) if model is state.model else heatmap_loss(out, target)
     if not torch.isfinite(loss):
         raise FloatingPointError(f"loss became {float(loss)} at step {state.step}; lower --lr")
     opt.zero_grad(set_to_none=True)
@@ -496,6 +508,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
                "entropy_floor": target_entropy(float(config.sigma), model.n_keypoints)
                if method_of(model) == "kipode" else None,
                "train_images_per_s": None, "infer_images_per_s": None, "seconds": 0.0}
+    keep_freed_memory()  # each step's activations reuse the last step's memory (no page faults)
     state = TrainState.start(model, lr=config.lr, weight_decay=config.weight_decay, total_steps=total_steps,
                              steps_per_epoch=steps_per_epoch, use_scaler=use_scaler, history=history)
     last_path = _last_checkpoint(config)

@@ -383,7 +383,7 @@ def test_new_render_options_leave_earlier_datasets_unchanged(tmp_path):
         [(j, R.tolist(), t.tolist()) for j, R, t in plain_poses]
     assert len(busy.masks) == len(busy_poses) + 2
     with pytest.raises(ValueError, match="background"):
-        write_dataset(tmp_path, OBJS, n_images=1, background="photo", **SMALL)
+        write_dataset(tmp_path, OBJS, n_images=1, background="poster", **SMALL)
     with pytest.raises(ValueError, match="distance"):
         write_dataset(tmp_path, OBJS, n_images=1, distance=(1.0, 0.5), **SMALL)
 

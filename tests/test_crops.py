@@ -11,6 +11,7 @@ import torch
 
 from kipode.camera import crop_matrix, project
 from kipode.data.augment import (
+    coarse_dropout,
     colour_jitter,
     gaussian_blur,
     gaussian_noise,
@@ -323,6 +324,41 @@ def test_augment_changes_images_per_epoch_and_keeps_keypoints_inside():
             aug.set_epoch(epoch)
             k = aug[i]["keypoints_2d"]
             assert (k >= -0.5).all() and (k <= 31.5).all()
+
+
+def test_cutout_paints_over_part_of_the_crop_and_keeps_everything_else():
+    recs = _records(2)
+    plain = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=0, augment=True)
+    zero = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=0, augment=True, cutout=0.0)
+    always = CropDataset(recs, {MUG.obj_id: KP}, crop_size=32, seed=0, augment=True, cutout=1.0)
+    for i in range(2):
+        a, b, c = plain[i], zero[i], always[i]
+        # cutout 0 draws nothing more: the crops of earlier versions
+        assert all(torch.equal(a[k], b[k]) for k in a if isinstance(a[k], torch.Tensor))
+        assert torch.equal(a["target"], c["target"]) and torch.equal(a["K"], c["K"])  # only the image changes
+        changed = (a["image"] != c["image"]).any(0).float().mean()
+        assert 0.005 < float(changed) < 0.65  # 1-4 rectangles of 10-40 % of each side
+
+
+def test_coarse_dropout_properties():
+    img = np.full((40, 40, 3), 0.5, dtype=np.float32)
+    out = coarse_dropout(img, np.random.default_rng(3), holes=(2, 2), size=(0.25, 0.25))
+    assert out.dtype == np.float32 and (out >= 0).all() and (out <= 1).all()
+    assert np.array_equal(img, np.full((40, 40, 3), 0.5, dtype=np.float32))  # the input is untouched
+    assert 0 < (out != 0.5).any(-1).sum() <= 2 * 10 * 10  # two 10 x 10 holes at most
+    assert np.array_equal(out, coarse_dropout(img, np.random.default_rng(3), holes=(2, 2), size=(0.25, 0.25)))
+    with pytest.raises(ValueError, match="holes, size"):
+        coarse_dropout(img, np.random.default_rng(0), holes=(0, 2))
+
+
+def test_gaussian_targets_are_the_exponential_of_the_log_heatmaps():
+    pts = torch.rand(16, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 70 - 3
+    for sigma in (0.5, 1.0, 2.0):
+        fast = gaussian_heatmaps(pts, 64, sigma)
+        assert fast.dtype == torch.float32 and fast.shape == (16, 64, 64)
+        ref = gaussian_log_heatmaps(pts, 64, sigma).exp().float()  # (N, r, r) exponentials, as before
+        assert torch.allclose(fast, ref, rtol=1e-6, atol=1e-12)
+        assert torch.allclose(fast.sum((-2, -1)), torch.ones(16), atol=1e-5)
 
 
 def test_dataset_errors():

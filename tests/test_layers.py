@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1] / "kipode"
 #: kipode's layers, lowest first. A module's package prefix matches its submodules (``kipode.data``).
 LAYERS: list[tuple[str, ...]] = [
     ("kipode._checks", "kipode._env", "kipode._io", "kipode._rng", "kipode._kernels", "kipode._configs"),
-    ("kipode.so3", "kipode.camera", "kipode.data.bop_io"),
+    ("kipode.so3", "kipode.camera", "kipode.data.bop_io", "kipode.paper", "kipode.seeds"),
     ("kipode.approximations",),
     ("kipode.likelihood",),
     ("kipode.distribution", "kipode.objects", "kipode.keypoints", "kipode.rendering", "kipode.toy",
@@ -30,7 +30,8 @@ LAYERS: list[tuple[str, ...]] = [
     # curves that checkpoints export and training writes
     ("kipode.viz_history",),
     ("kipode.data.augment", "kipode.data.crops", "kipode.data.photos", "kipode.data.scenes",
-     "kipode.data.synthetic", "kipode.data.render_config", "kipode.data.bop", "kipode.data.testset", "kipode.data.loading",
+     "kipode.data.synthetic", "kipode.data.render_config", "kipode.data.bop", "kipode.data.testset",
+     "kipode.data.loading",
      "kipode.config", "kipode.data.training_set", "kipode.data", "kipode.model"),
     ("kipode.baselines",),
     ("kipode.checkpoint",),

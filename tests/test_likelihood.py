@@ -323,7 +323,8 @@ def test_uniform_heatmaps_give_uniform_values():
 def test_one_parser_of_approximations():
     """``approximations.parse_approximation`` is the one reader: every spelling of a tau gives the
     same Tau, and the engine and the evaluation accept the same set with the same error type."""
-    assert parse_approximation("coupled") == Coupled() and parse_approximation(" Independent ") == Independent()
+    assert parse_approximation("coupled") == Coupled()
+    assert parse_approximation(" Independent ") == Independent()
     assert parse_approximation("4") == parse_approximation("tau=4") == parse_approximation(4) == Tau(4)
     assert parse_approximation("8").name == "tau=8" and parse_approximation("coupled").name == "coupled"
     a = Tau(8)

@@ -15,6 +15,7 @@ from kipode.model import (
     count_parameters,
     heatmap_cross_entropy,
     heatmap_loss,
+    heatmap_loss_from_logits,
     load_imagenet_weights,
     predict_log_heatmaps,
 )
@@ -219,3 +220,25 @@ def test_predict_errors(net):
         predict_log_heatmaps(net, bad, 1)
     with pytest.raises(ShapeError, match="obj_ids"):
         predict_log_heatmaps(net, torch.rand(2, 3, 32, 32), [1, 4, 7])
+
+
+def test_loss_from_logits_equals_eq7_on_the_log_heatmaps_with_the_same_gradient():
+    torch.manual_seed(0)
+    net = KeypointUNet([1, 2], n_keypoints=3, width=0.125)
+    images, ids = torch.rand(4, 3, 32, 32), torch.tensor([1, 2, 2, 1])
+    target = torch.softmax(torch.randn(4, 3, 32 * 32) * 3, -1).reshape(4, 3, 32, 32)
+    logits = net.logits(images, ids)
+    log_h = torch.log_softmax(logits.reshape(4, 3, -1), -1).reshape(4, 3, 32, 32)
+    assert torch.equal(log_h, net(images, ids))
+    fast = heatmap_loss_from_logits(logits, target)
+    grads_fast = torch.autograd.grad(fast, list(net.parameters()))
+    ref = heatmap_loss(net(images, ids), target)
+    grads_ref = torch.autograd.grad(ref, list(net.parameters()))
+    assert torch.isclose(fast, ref, rtol=1e-6)
+    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(grads_fast, grads_ref))
+    one_hot = torch.zeros_like(target).reshape(4, 3, -1)
+    one_hot[..., 5] = 1.0  # a target with zeros (sigma = 0): still finite and equal
+    one_hot = one_hot.reshape(target.shape)
+    assert torch.isclose(heatmap_loss_from_logits(logits, one_hot), heatmap_loss(net(images, ids), one_hot))
+    with pytest.raises(ShapeError, match="target"):
+        heatmap_loss_from_logits(logits, target[:, :2])

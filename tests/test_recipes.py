@@ -180,10 +180,12 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
         assert (opts["batch_size"], opts["crop_size"], opts["width"], opts["seed"], opts["precision"],
                 opts["val_images_per_object"], opts["val_recursion"]) == (32, 64, 0.5, 0, "bf16", 6, 2)
     lmo = load_recipe("lmo")
-    assert [s.name for s in lmo.stages] == ["lmo1"] and [r["split"] for r in lmo.renders] == ["train", "val"]
+    assert [s.name for s in lmo.stages] == ["lmo2"] and [r["split"] for r in lmo.renders] == ["train", "val"]
     s = lmo.stages[0].options
-    assert (s["epochs"], s["lr"], s["precision"], s["init_backbone"]) == (6, 2e-3, "fp32",
-                                                                         "{repo}/data/models/default.pt")
+    assert (s["epochs"], s["lr"], s["precision"], s["init_backbone"], s["cutout"]) == (
+        4, 2e-3, "fp32", "{repo}/data/models/default.pt", 0.5)
+    # the issue's budget: at least 30 000 renders, about 20 000 steps, validation on >= 100 render crops
+    assert lmo.renders[0]["images"] >= 30000 and s["val_images_per_object"] * 8 >= 100
     assert (RECIPES_DIR.parent / "data" / "models" / "default.pt").is_file()
     quick = load_recipe("quick")
     assert len(quick.stages) >= 2
@@ -192,22 +194,22 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
 def test_the_lmo_recipe_renders_as_the_readme_did(tmp_path, monkeypatch):
     """Its [[render]] tables become `kipode render`'s options ({lmo} and {out} resolved), and its stage
     trains on what they write, its encoder and decoder from the shipped default.pt."""
-    import kipode.cli.render as render_cli
     from kipode import recipes
     from kipode.data.bop import lmo_root
 
     if lmo_root() is None:
         pytest.skip("no LM-O dataset here ({lmo} has nothing to point at)")
     seen = []
-    monkeypatch.setattr(render_cli, "run", lambda args: seen.append(vars(args)))
+    monkeypatch.setattr(recipes, "render_dataset", seen.append)
     lmo = load_recipe("lmo")
     for options in lmo.renders:
         recipes._render(options, tmp_path, progress=False)
     want = {"out": str(tmp_path / "lmo_synth"), "models": str(lmo_root() / "models"),
-            "camera": str(lmo_root() / "camera.json"), "distance": [346.0, 1500.0], "background": "clutter",
-            "distractors": [1, 4], "occluders": [0, 3]}
-    assert [{k: s[k] for k in want} for s in seen] == [want, want]
-    assert [(s["split"], s["seed"], s["images"]) for s in seen] == [("train", 0, 6000), ("val", 1, 200)]
+            "camera": str(lmo_root() / "camera.json"), "distance": [400.0, 1500.0], "background": "photo",
+            "layout": "table", "free_fraction": 0.2, "elevation": [0.0, 89.0], "in_front": [0, 2],
+            "distractors": [1, 4], "occluders": [0, 2], "objects_per_image": [3, 8]}
+    assert [{k: getattr(c, k) for k in want} for c in seen] == [want, want]
+    assert [(c.split, c.seed, c.images) for c in seen] == [("train", 0, 30000), ("val", 1, 300)]
     config = recipes._stage_config(lmo.stages[0], lmo, tmp_path, {"device": "cpu"})
     shipped = RECIPES_DIR.parent / "data" / "models" / "default.pt"
     assert config.dataset == want["out"] and config.init_backbone == str(shipped)

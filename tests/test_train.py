@@ -30,7 +30,7 @@ from kipode.data.crops import target_entropy
 from kipode.data.loading import collate
 from kipode.distribution import rotation_distribution
 from kipode.evaluate import EvalCase, evaluate_cases
-from kipode.model import KeypointUNet, predict_log_heatmaps
+from kipode.model import KeypointUNet, heatmap_loss, predict_log_heatmaps
 from kipode.train import (
     TrainConfig,
     TrainState,
@@ -415,3 +415,40 @@ def test_cli_quick_mode_never_overrides_an_option_given(tmp_path, capsys):
     assert main(["train", "--quick", "--max-steps", "1", "--crop-size", "64", "--out", str(quick)]) == 0
     _, meta = load_model(quick / "model.pt")
     assert meta["crop_size"] == 64 and meta["step"] == 1
+
+
+def test_train_step_follows_the_reference_step_for_20_steps():
+    """The fast step (the head's scores into Eq. 7, fused AdamW) against the plain one (log-heatmaps
+    into Eq. 7, AdamW's for-each kernel).
+
+    Both compute the same loss and gradient to float32 rounding (the first step, tightly). Over
+    later steps the two drift apart by more than rounding: Adam divides each gradient by its own
+    running scale, so parameters whose gradients are near zero take lr-sized steps in whatever
+    direction rounding gives them. The plain step run on 1 thread instead of 2 drifts as much
+    (0.22 nats against this change's 0.12 on this 20-step run, measured when this test was written),
+    so over 20 steps the test asks for the same losses to 1 % only.
+    """
+    data = collate([FakeCrops(8)[i] for i in range(8)])
+    fast_net, ref_net = _net(), _net()
+    state = TrainState.start(fast_net, lr=3e-3, weight_decay=1e-4, total_steps=20, steps_per_epoch=20)
+    assert state.optimizer.defaults["fused"] is True
+    ref = TrainState.start(ref_net, lr=3e-3, weight_decay=1e-4, total_steps=20, steps_per_epoch=20)
+    ref.optimizer = torch.optim.AdamW(ref_net.parameters(), lr=3e-3, weight_decay=1e-4, foreach=True)
+    ref.scheduler = torch.optim.lr_scheduler.LambdaLR(ref.optimizer, lambda s: _lr_factor(s, 20, 1))
+    fast_net.train()
+    ref_net.train()
+    fast_losses, ref_losses = [], []
+    for step in range(20):
+        fast_losses.append(train_step(state, data))
+        loss = heatmap_loss(ref_net(data["image"], data["obj_id"]), data["target"])
+        ref.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if step == 0:  # the same gradient before any step (fused AdamW leaves .grad as it found it)
+            assert all(torch.allclose(a.grad, b.grad, rtol=1e-3, atol=1e-7)
+                       for a, b in zip(fast_net.parameters(), ref_net.parameters()))
+        ref.optimizer.step()
+        ref.scheduler.step()
+        ref_losses.append(float(loss.detach()))
+    assert abs(fast_losses[0] - ref_losses[0]) < 1e-5 * ref_losses[0]
+    assert fast_losses[-1] < fast_losses[0] - 0.5  # it learns
+    assert max(abs(a - b) / b for a, b in zip(fast_losses, ref_losses)) < 1e-2

@@ -1,4 +1,5 @@
-"""``python -m kipode render``: write a synthetic BOP dataset (:func:`kipode.data.render_config.render_dataset`).
+"""``python -m kipode render``: write a synthetic BOP dataset
+(:func:`kipode.data.render_config.render_dataset`).
 
 Of kipode's procedural objects by default, or of anyone's objects with ``--models DIR`` (a BOP
 ``models/`` folder: meshes in millimetres, ``models_info.json``), e.g. training data for LM-O:
@@ -20,7 +21,8 @@ __all__ = ["add_parser", "run"]
 #: Help the command line adds to a field's doc (what only the terminal needs to know).
 _EXTRA_HELP = {
     "objects": f"objects to show: names or obj_ids (procedural: {', '.join(OBJECT_NAMES)}; default: all)",
-    "workers": f"processes rendering in parallel (default: the CPU count, at most 8: {default_render_workers()})",
+    "workers": "processes rendering in parallel (default: the CPU count, at most 8: "
+               f"{default_render_workers()})",
 }
 
 

@@ -20,7 +20,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["random_gamma", "gaussian_blur", "gaussian_noise", "iso_noise", "colour_jitter", "photometric"]
+__all__ = ["random_gamma", "gaussian_blur", "gaussian_noise", "iso_noise", "colour_jitter", "photometric",
+           "coarse_dropout"]
 
 
 def random_gamma(img: np.ndarray, rng: np.random.Generator, low: float = 0.8,
@@ -104,3 +105,43 @@ def photometric(img: np.ndarray, rng: np.random.Generator, *, p_colour: float = 
     if u[4] < p_noise:
         img = gaussian_noise(img, rng)
     return np.clip(img, 0, 1).astype(np.float32)
+
+
+def coarse_dropout(img: np.ndarray, rng: np.random.Generator, *, holes: tuple[int, int] = (1, 4),
+                   size: tuple[float, float] = (0.1, 0.4)) -> np.ndarray:
+    """Coarse dropout (cutout): paint 1 to 4 rectangles over the image, each of sides ``size``
+    (a fraction of the image's side) and filled with one random colour or with noise, so the
+    network learns to read an object that something unseen in training hides.
+
+    We write our own rather than use albumentations' ``CoarseDropout``: it is a dozen lines, and
+    it keeps every draw on the crop's own ``Generator`` (reproducible per crop and epoch).
+
+    Args:
+        img: ``(H, W, 3)`` float32 RGB in ``[0, 1]``.
+        rng: the random generator.
+        holes: inclusive range of rectangles.
+        size: range of a rectangle's sides as fractions of the image's height and width.
+
+    Returns:
+        a new ``(H, W, 3)`` float32 image in ``[0, 1]``.
+
+    Example:
+        >>> img = np.zeros((32, 32, 3), dtype=np.float32)
+        >>> out = coarse_dropout(img, np.random.default_rng(1))
+        >>> out.shape, bool((out != 0).any()), bool((img == 0).all())
+        ((32, 32, 3), True, True)
+    """
+    if not (1 <= holes[0] <= holes[1] and 0 < size[0] <= size[1] <= 1):
+        raise ValueError(f"holes, size: need 1 <= holes[0] <= holes[1] and 0 < size[0] <= size[1] <= 1, "
+                         f"got {holes!r}, {size!r}")
+    out = np.array(img, dtype=np.float32, copy=True)
+    H, W = out.shape[:2]
+    for _ in range(int(rng.integers(holes[0], holes[1] + 1))):
+        h = max(1, int(round(H * rng.uniform(*size))))
+        w = max(1, int(round(W * rng.uniform(*size))))
+        y, x = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+        if rng.random() < 0.5:
+            out[y:y + h, x:x + w] = rng.random(3, dtype=np.float32)
+        else:
+            out[y:y + h, x:x + w] = rng.random((h, w, 3), dtype=np.float32)
+    return out

@@ -44,7 +44,7 @@ from torch.utils.data import Dataset
 
 from kipode._checks import as_tensor, check_shape
 from kipode.camera import crop_matrix
-from kipode.data.augment import photometric
+from kipode.data.augment import coarse_dropout, photometric
 
 __all__ = ["crop_box", "crop_record", "check_sigma", "gaussian_log_heatmaps", "gaussian_heatmaps",
            "one_hot_heatmaps", "target_entropy", "CropDataset"]
@@ -177,7 +177,13 @@ def gaussian_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
     pts = as_tensor(points_2d, "points_2d", dtype=torch.float64)
     if sigma == 0:
         return one_hot_heatmaps(pts, size).to(torch.float32)
-    return gaussian_log_heatmaps(pts, size, sigma).exp().to(torch.float32)
+    _check_size(size)
+    # exp(log w_v + log w_u) = w_v * w_u: two (N, r) exponentials and one outer product instead of
+    # N * r * r exponentials (the same numbers to float64 rounding; a crop's targets cost 10x less).
+    grid = torch.arange(size, dtype=torch.float64)
+    w_u = _gaussian_log_weights_1d(pts[..., 0:1], grid, sigma).exp()  # (*, r) over u
+    w_v = _gaussian_log_weights_1d(pts[..., 1:2], grid, sigma).exp()  # (*, r) over v
+    return (w_v[..., :, None] * w_u[..., None, :]).to(torch.float32)  # (*, r, r), [v, u]
 
 
 def target_entropy(sigma: float, n_keypoints: int = 1, *, samples: int = 256) -> float:
@@ -286,7 +292,7 @@ def _warp(rgb: np.ndarray, A: np.ndarray, size: int, side: float) -> np.ndarray:
 def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=None, bbox_obj=None,
                 augment: bool = False, sigma: float = 1.0, position_noise: float = 0.010,
                 scale_jitter: float = 0.05, pad: float = 1.2, rotation_deg: float = 15.0,
-                extra_scale: float = 0.10, shift: bool = True) -> dict:
+                extra_scale: float = 0.10, shift: bool = True, cutout: float = 0.0) -> dict:
     """Crop one object instance by the paper's protocol, with its heatmap targets.
 
     Args:
@@ -308,6 +314,9 @@ def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=
             further scale jitter.
         shift: shift the crop box at random (``False``, with ``scale_jitter=0`` and
             ``position_noise=0``: a ground-truth crop).
+        cutout: with ``augment``, the probability of coarse dropout after the photometric
+            augmentations (:func:`kipode.data.augment.coarse_dropout`); 0 draws nothing more, so the
+            crops stay those of earlier versions.
 
     Returns:
         dict of ``image`` (3, r, r) float32 RGB in [0, 1]; ``target`` (N, r, r) float32; ``K`` (3, 3)
@@ -362,6 +371,8 @@ def crop_record(rgb, K, R, t, keypoints, *, crop_size: int = 64, seed=None, rng=
     image = crop.astype(np.float32) / 255.0
     if augment:
         image = photometric(image, rng)
+        if cutout > 0 and rng.random() < cutout:
+            image = coarse_dropout(image, rng)
     K_crop = A @ Km
     uv_crop = uv @ A[:2, :2].T + A[:2, 2]
     t_est = tv + rng.uniform(-position_noise, position_noise, 3)
@@ -389,7 +400,8 @@ class CropDataset(Dataset):
         seed: item ``i`` draws from ``default_rng([seed, epoch, i])``: deterministic for
             ``(seed, epoch, index)``; :meth:`set_epoch` changes the epoch (0 at first).
         sigma, position_noise, scale_jitter: as in :func:`crop_record` (``sigma = 0``: one-hot targets).
-        **crop_kwargs: further keywords of :func:`crop_record` (``pad``, ``rotation_deg``, ``extra_scale``).
+        **crop_kwargs: further keywords of :func:`crop_record` (``pad``, ``rotation_deg``, ``extra_scale``,
+            ``shift``, ``cutout``).
 
     Each item is the dict of :func:`crop_record` plus ``"obj_id"`` (int); the default collate
     stacks a batch.
@@ -415,7 +427,7 @@ class CropDataset(Dataset):
         if missing:
             raise ValueError(f"keypoints: no keypoints for obj_ids {missing} of the records; "
                              f"given: {sorted(self.keypoints)}")
-        allowed = {"pad", "rotation_deg", "extra_scale", "shift"}
+        allowed = {"pad", "rotation_deg", "extra_scale", "shift", "cutout"}
         if set(crop_kwargs) - allowed:
             raise TypeError(f"CropDataset: unexpected keywords {sorted(set(crop_kwargs) - allowed)}; "
                             f"allowed: {sorted(allowed)}")

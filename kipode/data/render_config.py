@@ -58,7 +58,8 @@ class RenderConfig:
     seed: int = 0
     models: str | None = field(default=None, metadata={"metavar": "DIR"})
     objects: list[str] | None = field(default=None, metadata={"nargs": "+", "metavar": "NAME"})
-    objects_per_image: tuple[int, int] = field(default=(1, 3), metadata={"nargs": 2, "metavar": ("MIN", "MAX")})
+    objects_per_image: tuple[int, int] = field(default=(1, 3),
+                                               metadata={"nargs": 2, "metavar": ("MIN", "MAX")})
     occluders: tuple[int, int] = field(default=(0, 2), metadata={"nargs": 2, "metavar": ("MIN", "MAX")})
     background: str = field(default="simple", metadata={"choices": ["simple", "clutter", "photo"]})
     layout: str = field(default="free", metadata={"choices": ["free", "table"]})
@@ -120,10 +121,12 @@ def render_dataset(config: RenderConfig) -> dict:
         camera = {"K": K, "width": width, "height": height}
     distance = None if config.distance is None else (config.distance[0] / 1000.0, config.distance[1] / 1000.0)
     table = {}
-    if config.layout == "table":  # the capture's ranges; --distance is the camera's distance to the table scene
+    # the capture's ranges; --distance is the camera's distance to the table scene
+    if config.layout == "table":
         table = {"layout": "table", "free_fraction": config.free_fraction,
                  "capture": TableCapture(distance=distance or TableCapture().distance,
-                                         elevation_deg=tuple(config.elevation), in_front=tuple(config.in_front))}
+                                         elevation_deg=tuple(config.elevation),
+                                         in_front=tuple(config.in_front))}
     workers = default_render_workers() if config.workers is None else config.workers
     return write_dataset(config.out, objects, split=config.split, n_images=config.images, seed=config.seed,
                          objects_per_image=(lo, hi), occluders=tuple(config.occluders), distance=distance,

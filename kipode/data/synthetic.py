@@ -30,6 +30,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import multiprocessing
 import os
@@ -46,11 +47,14 @@ from tqdm.auto import tqdm
 
 from kipode._checks import is_positive_int
 from kipode.data.bop_io import read_json, write_image, write_json_atomic, write_ply
+from kipode.data.photos import photo_background
+from kipode.data.scenes import TableCapture, sample_table_scene
 from kipode.objects import OBJECT_NAMES, ObjectModel, default_objects
 from kipode.rendering import random_light, render_scene
 
 __all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "random_background",
-           "random_rotation", "bbox_of_mask", "DEPTH_SCALE", "POOL_MIN_IMAGES"]
+           "clutter_background", "photo_clutter_background", "random_rotation", "bbox_of_mask", "DEPTH_SCALE",
+           "POOL_MIN_IMAGES", "LAYOUTS"]
 
 # YCB-V's intrinsics (BOP's camera_uw.json), the default camera, 640 x 480.
 YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
@@ -161,8 +165,29 @@ def _distractor_objects() -> list[ObjectModel]:
     return default_objects()
 
 
+def photo_clutter_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """A background of real photographs (:func:`kipode.data.photos.photo_background`): 60 % of the
+    time a photograph under a few pasted patches of other photographs, else a
+    :func:`clutter_background` with photographs pasted into it. Never a test image of any dataset."""
+    if rng.random() < 0.6:
+        img = photo_background(rng, width, height)
+        n_patches = int(rng.integers(0, 4))
+    else:
+        img = clutter_background(rng, width, height)
+        n_patches = int(rng.integers(2, 7))
+    for _ in range(n_patches):
+        pw, ph = (int(rng.integers(max(2, width // 10), max(3, width // 2))),
+                  int(rng.integers(max(2, height // 10), max(3, height // 2))))
+        x, y = int(rng.integers(0, width - pw + 1)), int(rng.integers(0, height - ph + 1))
+        img[y:y + ph, x:x + pw] = photo_background(rng, pw, ph)
+    return img
+
+
 #: The backgrounds :func:`write_dataset` can draw.
-BACKGROUNDS = {"simple": random_background, "clutter": clutter_background}
+BACKGROUNDS = {"simple": random_background, "clutter": clutter_background, "photo": photo_clutter_background}
+#: The scene layouts :func:`write_dataset` can draw: objects floating at uniform rotations, or standing
+#: on a table (:mod:`kipode.data.scenes`).
+LAYOUTS = ("free", "table")
 
 
 def _random_occluder(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -221,6 +246,42 @@ def write_models(root, objects: list[ObjectModel]) -> Path:
     return models
 
 
+def _primitive_occluders(rng, objects, poses, occluders) -> list:
+    """Unannotated boxes, spheres and cylinders, each in front of a random annotated object."""
+    occ = []
+    for _ in range(int(rng.integers(occluders[0], occluders[1] + 1))):
+        j, _, t_target = poses[int(rng.integers(len(poses)))]
+        mesh = _random_occluder(rng)
+        radius = objects[j].models_info["diameter"] / 2000.0
+        # In front of the target, shifted sideways by up to about its radius.
+        z = t_target[2] - radius - rng.uniform(0.05, 0.3)
+        z = max(z, 0.2)
+        shift = rng.uniform(-1.2, 1.2, 2) * radius
+        t = np.array([t_target[0] + shift[0], t_target[1] + shift[1], 0.0])
+        t[:2] *= z / t_target[2]
+        t[2] = z
+        occ.append((mesh, random_rotation(rng), t))
+    return occ
+
+
+def _sample_table(rng, objects, objects_per_image, occluders, distractors, capture: TableCapture):
+    """A table-top scene (:func:`kipode.data.scenes.sample_table_scene`): ``(poses, occluders)`` as
+    :func:`_sample_scene` returns them. The dataset's own objects occlude each other; primitive
+    occluders go in front of them and procedural distractors stand around them."""
+    n_obj = len(objects)
+    lo, hi = objects_per_image
+    k = int(rng.integers(lo, min(hi, n_obj) + 1))
+    chosen = rng.choice(n_obj, size=k, replace=False)
+    pool = _distractor_objects()
+    clutter = [pool[int(rng.integers(len(pool)))].mesh
+               for _ in range(int(rng.integers(distractors[0], distractors[1] + 1)))]
+    placed, others = sample_table_scene(rng, [objects[j].mesh for j in chosen], clutter, capture)
+    poses = [(int(j), R, t) for j, (R, t) in zip(chosen, placed)]
+    occ = _primitive_occluders(rng, objects, poses, occluders)
+    occ += [(m, R, t) for m, (R, t) in zip(clutter, others)]
+    return poses, occ
+
+
 def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px, distance=None,
                   distractors=(0, 0)):
     n_obj = len(objects)
@@ -242,19 +303,7 @@ def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, 
                 break
         placed.append((t, radius))
         poses.append((int(j), random_rotation(rng), t))
-    occ = []
-    for _ in range(int(rng.integers(occluders[0], occluders[1] + 1))):
-        j, _, t_target = poses[int(rng.integers(len(poses)))]
-        mesh = _random_occluder(rng)
-        radius = objects[j].models_info["diameter"] / 2000.0
-        # In front of the target, shifted sideways by up to about its radius.
-        z = t_target[2] - radius - rng.uniform(0.05, 0.3)
-        z = max(z, 0.2)
-        shift = rng.uniform(-1.2, 1.2, 2) * radius
-        t = np.array([t_target[0] + shift[0], t_target[1] + shift[1], 0.0])
-        t[:2] *= z / t_target[2]
-        t[2] = z
-        occ.append((mesh, random_rotation(rng), t))
+    occ = _primitive_occluders(rng, objects, poses, occluders)
     if distractors[1] > 0:  # only then: the draws of datasets without distractors stay as they were
         zs = [t[2] for _, _, t in poses]
         for _ in range(int(rng.integers(distractors[0], distractors[1] + 1))):
@@ -266,10 +315,15 @@ def _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, 
 
 
 def _make_image(g: int, seed: int, objects, K, width, height, objects_per_image, occluders, size_px,
-                distance=None, background="simple", distractors=(0, 0)):
+                distance=None, background="simple", distractors=(0, 0), *, layout: str = "free",
+                capture: TableCapture | None = None, free_fraction: float = 0.0):
     rng = np.random.default_rng([seed, g])
-    poses, occ = _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px,
-                               distance, distractors)
+    # The table layout draws its share of free images first; the free layout's draws stay as they were.
+    if layout == "table" and rng.random() >= free_fraction:
+        poses, occ = _sample_table(rng, objects, objects_per_image, occluders, distractors, capture)
+    else:
+        poses, occ = _sample_scene(rng, objects, K, width, height, objects_per_image, occluders, size_px,
+                                   distance, distractors)
     background = BACKGROUNDS[background](rng, width, height)
     meshes = [objects[j].mesh for j, _, _ in poses] + [m for m, _, _ in occ]
     Rs = [R for _, R, _ in poses] + [R for _, R, _ in occ]
@@ -295,6 +349,9 @@ class _ImageJob(NamedTuple):
     distance: tuple[float, float] | None = None
     background: str = "simple"
     distractors: tuple[int, int] = (0, 0)
+    layout: str = "free"
+    capture: TableCapture | None = None
+    free_fraction: float = 0.0
 
 
 def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[int, list, list]:
@@ -305,7 +362,8 @@ def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[i
     """
     K = job.K
     poses, out = _make_image(g, job.seed, job.objects, K, job.width, job.height, job.objects_per_image,
-                             job.occluders, job.size_px, job.distance, job.background, job.distractors)
+                             job.occluders, job.size_px, job.distance, job.background, job.distractors,
+                             layout=job.layout, capture=job.capture, free_fraction=job.free_fraction)
     gt, gt_info = [], []
     for gt_idx, (j, R, t) in enumerate(poses):
         o = job.objects[j]
@@ -370,7 +428,8 @@ def _image_writer(job: _ImageJob, workers: int):
 
 
 def _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px, image_format,
-              images_per_scene, write_depth, distance=None, background="simple", distractors=(0, 0)):
+              images_per_scene, write_depth, distance=None, background="simple", distractors=(0, 0),
+              layout="free", capture=None, free_fraction=0.0):
     out = {"split": split, "seed": int(seed), "width": int(width), "height": int(height),
            "cam_K": [float(x) for x in np.asarray(K).reshape(-1)],
            "objects": {str(o.obj_id): o.name for o in objects},
@@ -384,6 +443,11 @@ def _settings(objects, split, seed, width, height, K, objects_per_image, occlude
         out["background"] = background
     if distractors[1] > 0:
         out["distractors"] = [int(d) for d in distractors]
+    if layout != "free":
+        out["layout"] = layout
+        out["capture"] = {k: list(v) if isinstance(v, tuple) else v
+                          for k, v in dataclasses.asdict(capture).items()}
+        out["free_fraction"] = float(free_fraction)
     return out
 
 
@@ -396,6 +460,7 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
                   objects_per_image: tuple[int, int] = (1, 3), occluders: tuple[int, int] = (0, 2),
                   size_px: tuple[float, float] = (100.0, 250.0), distance: tuple[float, float] | None = None,
                   background: str = "simple", distractors: tuple[int, int] = (0, 0),
+                  layout: str = "free", capture: TableCapture | None = None, free_fraction: float = 0.0,
                   image_format: str = "jpg",
                   images_per_scene: int = 1000, write_depth: bool = False, flush_every: int = 50,
                   progress: bool = True, workers: int = 1) -> dict:
@@ -415,10 +480,18 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         size_px: range of the objects' apparent size (diameter in pixels) they are placed at.
         distance: instead of ``size_px``, place the objects at depths uniform in this range, metres
             (LM-O's objects lie 0.35 to 1.5 m from the camera).
-        background: ``"simple"`` (:func:`random_background`) or ``"clutter"``
-            (:func:`clutter_background`, busier, closer to real scenes).
+        background: ``"simple"`` (:func:`random_background`), ``"clutter"``
+            (:func:`clutter_background`, busier, closer to real scenes) or ``"photo"``
+            (:func:`photo_clutter_background`: real photographs that scikit-image ships).
         distractors: inclusive range of unannotated clutter objects per image (kipode's procedural
-            objects, around and behind the annotated ones).
+            objects, around and behind the annotated ones; on the table with ``layout="table"``).
+        layout: ``"free"``: objects at uniformly random rotations anywhere in the frame;
+            ``"table"``: objects standing upright on a table, the dataset's own objects occluding
+            each other, seen from a hand-held camera (:mod:`kipode.data.scenes`).
+        capture: with ``layout="table"``, the ranges of the scene and camera
+            (:class:`kipode.data.scenes.TableCapture`; default: its defaults).
+        free_fraction: with ``layout="table"``, the share of images drawn with the free layout
+            (uniform rotations), so that no pose of the rotation group is left unseen.
         image_format: ``"jpg"`` (quality 95, small) or ``"png"`` (lossless).
         images_per_scene: images per scene folder (BOP's scenes hold up to 1000).
         write_depth: also write ``depth/`` (uint16 png, :data:`DEPTH_SCALE` mm per unit).
@@ -460,6 +533,17 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         raise ValueError(f"background: must be one of {sorted(BACKGROUNDS)}, got {background!r}")
     if not 0 <= distractors[0] <= distractors[1]:
         raise ValueError(f"distractors: need 0 <= low <= high, got {distractors!r}")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: must be one of {list(LAYOUTS)}, got {layout!r}")
+    if layout == "table":
+        capture = TableCapture() if capture is None else capture
+        if not isinstance(capture, TableCapture):
+            raise ValueError(f"capture: must be a kipode.data.scenes.TableCapture, got "
+                             f"{type(capture).__name__}")
+    elif capture is not None or free_fraction:
+        raise ValueError("capture, free_fraction: only for layout='table'")
+    if not 0.0 <= free_fraction <= 1.0:
+        raise ValueError(f"free_fraction: must be in [0, 1], got {free_fraction!r}")
     if images_per_scene < 1:
         raise ValueError(f"images_per_scene: must be positive, got {images_per_scene!r}")
     if not is_positive_int(workers):
@@ -469,7 +553,8 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
         raise ValueError(f"K: must be a (3, 3) pinhole matrix with last row (0, 0, 1), got {K.tolist()}")
 
     settings = _settings(objects, split, seed, width, height, K, objects_per_image, occluders, size_px,
-                         image_format, images_per_scene, write_depth, distance, background, distractors)
+                         image_format, images_per_scene, write_depth, distance, background, distractors,
+                         layout, capture, free_fraction)
     settings_path = root / split / _SETTINGS_FILE
     if settings_path.exists():
         old = read_json(settings_path)
@@ -489,7 +574,8 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
     n_scenes = (int(n_images) + images_per_scene - 1) // images_per_scene
     job = _ImageJob(objects, K, width, height, objects_per_image, occluders, size_px, seed, image_format,
                     write_depth, None if distance is None else (float(distance[0]), float(distance[1])),
-                    background, (int(distractors[0]), int(distractors[1])))
+                    background, (int(distractors[0]), int(distractors[1])), layout, capture,
+                    float(free_fraction))
     with _image_writer(job, workers) as write_images:
         for scene_id in range(n_scenes):
             scene = root / split / f"{scene_id:06d}"
