@@ -58,6 +58,7 @@ from kipode.evaluate import (
     rotation_distribution_for,
     upper_bound,
 )
+from kipode.metrics import paired_mean_ll, result_fields
 from kipode.so3 import check_recursion, grid_size
 
 __all__ = ["CALIBRATED", "ApproximationComparison", "compare_approximations", "named_approximations"]
@@ -111,36 +112,35 @@ class ApproximationComparison:
             return _mean(per.get(obj, []))
         return _mean(v for v in (_mean(x) for x in per.values()) if v is not None)
 
-    def _fields(self, res: EvaluationResult, name: str | None) -> dict:
-        objects = {}
-        for obj, o in res.objects.items():
-            objects[obj] = {"mean_ll": float(o.mean_ll),
-                            "coverage": {level_key(a): float(c) for a, c in o.coverage(self.levels).items()},
-                            "spread_deg": float(o.spread_deg)}
-            if name is not None:
-                objects[obj]["kl_to_exact"] = self.kl_to_exact(name, obj)
-                objects[obj]["tau"] = self.taus.get(name)
-        out = {"mean_ll": float(res.mean_ll),
-               "coverage": {level_key(a): float(c) for a, c in res.coverage().items()},
-               "spread_deg": float(_mean(o.spread_deg for o in res.objects.values()))}
+    def _fields(self, res: EvaluationResult, name: str | None, crops: bool) -> dict:
+        out = result_fields(res, crops=crops)
         if name is not None:
             out["kl_to_exact"] = self.kl_to_exact(name)
             out["tau"] = self.taus.get(name)
-        out["objects"] = objects
+            for obj, fields in out["objects"].items():
+                fields["kl_to_exact"] = self.kl_to_exact(name, obj)
+                fields["tau"] = self.taus.get(name)
         return out
 
-    def to_json(self) -> dict:
-        """``{"recursion", "uniform_ll", "upper_bound", "approximations": {name: {"mean_ll", "coverage":
-        {"0.5", "0.9", "0.95"}, "spread_deg", "kl_to_exact", "tau", "objects": {object: {...the same
-        fields}}}}, "exact": {"mean_ll", "coverage", "spread_deg", "objects"} or null, "calibration":
-        {"tau_mean_ll", "tau_coverage", "n_cases", ...} or null}``; ``kl_to_exact`` is null without
-        an exact answer, ``tau`` null for the approximations without one."""
+    def paired(self) -> dict:
+        """``{"A - B": {"mean", "ci"}}``: every pair of approximations' meanLL difference on these
+        crops with its paired 95 % interval (:func:`kipode.metrics.paired_mean_ll`)."""
+        return paired_mean_ll(self.results)
+
+    def to_json(self, *, crops: bool = False) -> dict:
+        """``{"recursion", "uniform_ll", "upper_bound", "approximations": {name: {"mean_ll", "mean_ll_ci",
+        "coverage": {"0.5", "0.9", "0.95"}, "coverage_ci", "spread_deg", "spread_deg_ci", "kl_to_exact",
+        "tau", "objects": {object: {...the same fields}}}}, "paired": {"A - B": {"mean", "ci"}},
+        "exact": {the fields of kipode.metrics.result_fields} or null, "calibration": {"tau_mean_ll",
+        "tau_coverage", "n_cases", ...} or null}``; ``kl_to_exact`` is null without an exact answer,
+        ``tau`` null for the approximations without one; ``crops=True`` adds each result's ``"crops"``."""
         return {
             "recursion": int(self.recursion),
             "uniform_ll": float(LOG_UNIFORM),
             "upper_bound": float(upper_bound(self.recursion)),
-            "approximations": {name: self._fields(res, name) for name, res in self.results.items()},
-            "exact": self._fields(self.exact, None) if self.exact is not None else None,
+            "approximations": {name: self._fields(res, name, crops) for name, res in self.results.items()},
+            "paired": self.paired(),
+            "exact": self._fields(self.exact, None, crops) if self.exact is not None else None,
             "calibration": self.calibration.to_json() if self.calibration is not None else None,
         }
 

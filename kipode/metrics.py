@@ -15,6 +15,9 @@ the pipeline): pure functions of distributions and numbers, and the containers o
 * :class:`EvalCase` (one test crop: what every metric reads), :class:`ObjectResult` (the per-crop
   values of one object) and :class:`EvaluationResult` (per object, with the JSON of
   ``evaluate --json`` and the table).
+* Intervals (:mod:`kipode.intervals`): every mean above gets a bootstrap 95 % interval, the crops
+  resampled within objects (:meth:`EvaluationResult.mean_ll_interval`, :func:`result_fields`), and
+  two results on the same crops their paired difference (:func:`paired_mean_ll`).
 
 Example:
     >>> round(uniform_ll(), 4), [round(upper_bound(s), 1) for s in (2, 3, 4, 5)]
@@ -34,6 +37,7 @@ import torch
 from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_dims
 from kipode.approximations import CropContext
 from kipode.distribution import LOG_UNIFORM, log_density_bound
+from kipode.intervals import DRAWS, Interval, grouped_mean_interval, paired_difference
 from kipode.so3 import check_recursion, grid_size, nearest
 
 __all__ = [
@@ -54,6 +58,8 @@ __all__ = [
     "EvalCase",
     "ObjectResult",
     "EvaluationResult",
+    "result_fields",
+    "paired_mean_ll",
 ]
 
 DEFAULT_LEVELS = (0.5, 0.9, 0.95)
@@ -340,6 +346,21 @@ class ObjectResult:
         """Coverage of the highest-density regions at each level."""
         return coverage(self.credible_masses, levels)
 
+    def mean_ll_interval(self, *, draws: int = DRAWS, seed: int = 0) -> Interval:
+        """meanLL with its bootstrap 95 % interval (this object's crops resampled)."""
+        return grouped_mean_interval({self.name: self.log_likelihoods}, draws=draws, seed=seed)
+
+    def spread_interval(self, *, draws: int = DRAWS, seed: int = 0) -> Interval:
+        """Mean spread in degrees with its bootstrap 95 % interval."""
+        degrees = [math.degrees(s) for s in self.spreads]
+        return grouped_mean_interval({self.name: degrees}, draws=draws, seed=seed)
+
+    def coverage_intervals(self, levels: Sequence[float] = DEFAULT_LEVELS, *, draws: int = DRAWS,
+                           seed: int = 0) -> dict[float, Interval]:
+        """level -> the coverage of its region with a bootstrap 95 % interval."""
+        return {a: grouped_mean_interval({self.name: _inside(self.credible_masses, a)}, draws=draws,
+                                         seed=seed) for a in check_levels(levels)}
+
     def add(self, dist, case: EvalCase, generator: torch.Generator | None = None) -> None:
         """Score one image: append the numbers of ``dist`` (its rotation distribution) at ``case``'s truth."""
         self.score(dist, case.R, case.symmetries, generator)
@@ -409,24 +430,29 @@ class EvaluationResult:
         """Coverage over all images of all objects, at each level."""
         return coverage([c for o in self.objects.values() for c in o.credible_masses], self.levels)
 
-    def to_json(self) -> dict:
-        """The JSON of ``evaluate --json``: ``{"method", "recursion", "uniform_ll", "upper_bound", "mean_ll",
-        "objects": {name: {"mean_ll", "n", "spread_deg", "coverage": {"0.5", "0.9", "0.95"}}}}``."""
+    def mean_ll_interval(self, *, draws: int = DRAWS, seed: int = 0) -> Interval:
+        """The dataset's meanLL (the mean over objects) with its bootstrap 95 % interval, the crops
+        resampled within each object."""
+        return grouped_mean_interval({n: o.log_likelihoods for n, o in self.objects.items()}, draws=draws,
+                                     seed=seed)
+
+    def coverage_intervals(self, *, draws: int = DRAWS, seed: int = 0) -> dict[float, Interval]:
+        """level -> the coverage over all crops (pooled, as :meth:`coverage`) with its interval."""
+        return {a: grouped_mean_interval({n: _inside(o.credible_masses, a) for n, o in self.objects.items()},
+                                         pooled=True, draws=draws, seed=seed)
+                for a in self.levels}
+
+    def to_json(self, *, crops: bool = False) -> dict:
+        """The JSON of ``evaluate --json``: ``{"method", "recursion", "uniform_ll", "upper_bound"}`` and
+        the fields of :func:`result_fields` (``"mean_ll"``, ``"mean_ll_ci"``, ``"coverage"``,
+        ``"coverage_ci"``, ``"spread_deg"``, ``"spread_deg_ci"``, ``"objects"`` with the same per
+        object and ``"n"``; with ``crops=True`` also ``"crops"``: every crop's values)."""
         return {
             "method": self.method,
             "recursion": int(self.recursion),
             "uniform_ll": float(self.uniform_ll),
             "upper_bound": float(self.upper_bound),
-            "mean_ll": float(self.mean_ll),
-            "objects": {
-                name: {
-                    "mean_ll": float(o.mean_ll),
-                    "n": int(o.n),
-                    "spread_deg": float(o.spread_deg),
-                    "coverage": {level_key(a): float(c) for a, c in o.coverage(self.levels).items()},
-                }
-                for name, o in self.objects.items()
-            },
+            **result_fields(self, crops=crops),
         }
 
     def _source(self) -> str:
@@ -442,7 +468,7 @@ class EvaluationResult:
             f"{self._source()}; uniform {self.uniform_ll:.3f}, "
             f"upper bound {self.upper_bound:.3f}",
             f"{'object':<12}{'n':>4}{'meanLL':>9}{'spread_deg':>11}{cov_head}"
-            f"{'  true mass':>11}{'  sym mass':>10}",
+            f"{'  true mass':>11}{'  sym mass':>10}   meanLL 95 % interval",
         ]
         for name, o in self.objects.items():
             cov = "".join(f"  {c:8.2f}" for c in o.coverage(self.levels).values())
@@ -450,15 +476,74 @@ class EvaluationResult:
             sms = o.symmetric_masses
             sm = f"{sum(sms) / len(sms):10.3f}" if sms else f"{'-':>10}"
             flag = " *" if o.mean_ll < self.uniform_ll else ""
-            lines.append(f"{name:<12}{o.n:>4}{o.mean_ll:9.3f}{o.spread_deg:11.1f}{cov}{tm:11.3f}{sm}{flag}")
+            iv = o.mean_ll_interval()
+            lines.append(f"{name:<12}{o.n:>4}{o.mean_ll:9.3f}{o.spread_deg:11.1f}{cov}{tm:11.3f}{sm}"
+                         f"   [{iv.lo:.2f}, {iv.hi:.2f}]{flag}")
         total = "".join(f"  {c:8.2f}" for c in self.coverage().values())
+        iv = self.mean_ll_interval()
         lines.append(f"{'all objects':<12}{sum(o.n for o in self.objects.values()):>4}{self.mean_ll:9.3f}"
-                     f"{'':11}{total}")
+                     f"{'':11}{total}{'':21}   [{iv.lo:.2f}, {iv.hi:.2f}]")
         lines.append(f"{'uniform':<12}{'':4}{self.uniform_ll:9.3f}")
         lines.append(f"{'upper bound':<12}{'':4}{self.upper_bound:9.3f}")
         if any(o.mean_ll < self.uniform_ll for o in self.objects.values()):
             lines.append("* below the uniform distribution")
         return "\n".join(lines)
+
+
+def _inside(credible_masses: Sequence[float], level: float) -> list[float]:
+    """1.0 where the truth lies inside the ``level`` region (credible mass <= level), else 0.0: the
+    per-crop values whose mean is :func:`coverage`."""
+    return [1.0 if c <= level else 0.0 for c in credible_masses]
+
+
+def result_fields(result: EvaluationResult, *, crops: bool = False, draws: int = DRAWS,
+                  seed: int = 0) -> dict:
+    """The numbers of a result with their bootstrap 95 % intervals, as kipode's JSON writes them.
+
+    ``{"mean_ll", "mean_ll_ci", "coverage": {"0.5", ...}, "coverage_ci": {"0.5": [lo, hi], ...},
+    "spread_deg", "spread_deg_ci", "objects": {name: {"n", and the same fields}}}``; the dataset's
+    ``mean_ll`` and ``spread_deg`` are means over objects, its coverage pools the crops. With
+    ``crops=True`` also ``"crops": {name: {"log_likelihood": [...], "credible_mass": [...],
+    "spread_deg": [...]}}``. The intervals resample the crops within objects from ``seed``.
+    """
+    def block(mean: Interval, spread: Interval, cov: dict[float, Interval]) -> dict:
+        return {"mean_ll": float(mean.estimate), "mean_ll_ci": mean.to_json(),
+                "coverage": {level_key(a): float(c.estimate) for a, c in cov.items()},
+                "coverage_ci": {level_key(a): c.to_json() for a, c in cov.items()},
+                "spread_deg": float(spread.estimate), "spread_deg_ci": spread.to_json()}
+
+    options = {"draws": draws, "seed": seed}
+    spreads = {n: [math.degrees(s) for s in o.spreads] for n, o in result.objects.items()}
+    out = block(result.mean_ll_interval(**options), grouped_mean_interval(spreads, **options),
+                result.coverage_intervals(**options))
+    out["objects"] = {
+        name: {"n": int(o.n), **block(o.mean_ll_interval(**options), o.spread_interval(**options),
+                                      o.coverage_intervals(result.levels, **options))}
+        for name, o in result.objects.items()}
+    if crops:
+        out["crops"] = {name: {"log_likelihood": [float(x) for x in o.log_likelihoods],
+                               "credible_mass": [float(x) for x in o.credible_masses],
+                               "spread_deg": [math.degrees(x) for x in o.spreads]}
+                        for name, o in result.objects.items()}
+    return out
+
+
+def paired_mean_ll(results: Mapping[str, EvaluationResult], *, draws: int = DRAWS, seed: int = 0) -> dict:
+    """The paired meanLL differences of results on the same crops: ``{"A - B": {"mean", "ci"}}`` for
+    every pair, ``A`` given before ``B``; a difference is a finding only when ``ci`` excludes 0.
+
+    Raises:
+        ValueError: two results do not hold the same objects with the same numbers of crops.
+    """
+    names = list(results)
+    out = {}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            iv = paired_difference({n: o.log_likelihoods for n, o in results[a].objects.items()},
+                                   {n: o.log_likelihoods for n, o in results[b].objects.items()},
+                                   draws=draws, seed=seed)
+            out[f"{a} - {b}"] = {"mean": float(iv.estimate), "ci": iv.to_json()}
+    return out
 
 
 def _has_symmetry(S: torch.Tensor | None) -> bool:

@@ -24,7 +24,8 @@ from tests.helpers import GEN, one_thread  # noqa: F401  (autouse fixture: one i
 
 R_CROP = 48
 K_CROP = torch.tensor([[300.0, 0.0, 23.5], [0.0, 300.0, 23.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
-FIELDS = {"mean_ll", "coverage", "spread_deg", "kl_to_exact", "tau", "objects"}
+FIELDS = {"mean_ll", "mean_ll_ci", "coverage", "coverage_ci", "spread_deg", "spread_deg_ci", "kl_to_exact",
+          "tau", "objects"}
 
 
 def _cases(n_per_object=2, seed=0, names=("a", "b"), sigma=1.5):
@@ -58,7 +59,8 @@ def test_the_table_and_the_json_schema():
     assert res.names == ["coupled", "independent", "tau=4", "robust(eps=0.05)"]
     js = res.to_json()
     json.loads(json.dumps(js))  # plain JSON
-    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "approximations", "exact", "calibration"}
+    assert set(js) == {"recursion", "uniform_ll", "upper_bound", "approximations", "paired", "exact",
+                       "calibration"}
     assert js["exact"] is None and js["calibration"] is None and js["uniform_ll"] == uniform_ll()
     for name, v in js["approximations"].items():
         assert set(v) == FIELDS and set(v["coverage"]) == {"0.5", "0.9", "0.95"}
@@ -66,9 +68,18 @@ def test_the_table_and_the_json_schema():
         assert v["tau"] == (4.0 if name == "tau=4" else None)
         assert list(v["objects"]) == ["a", "b"]
         for o in v["objects"].values():
-            assert set(o) == FIELDS - {"objects"} and o["kl_to_exact"] is None
+            assert set(o) == FIELDS - {"objects"} | {"n"} and o["kl_to_exact"] is None
         # the dataset's score is the mean of the objects' scores
         assert v["mean_ll"] == pytest.approx(sum(o["mean_ll"] for o in v["objects"].values()) / 2)
+    # the paired differences: every pair, on the same crops, each mean the difference of the meanLLs
+    assert list(js["paired"])[:3] == ["coupled - independent", "coupled - tau=4",
+                                      "coupled - robust(eps=0.05)"]
+    assert len(js["paired"]) == 6
+    for key, d in js["paired"].items():
+        a, b = key.split(" - ")
+        apx = js["approximations"]
+        assert d["mean"] == pytest.approx(apx[a]["mean_ll"] - apx[b]["mean_ll"], abs=1e-9)
+        assert d["ci"][0] <= d["mean"] <= d["ci"][1]
     table = res.table()
     assert all(name in table for name in res.names) and "all objects" in table and "KL" not in table
 
@@ -95,7 +106,7 @@ def test_kl_of_the_exact_answer_to_itself_is_zero():
     js = res.to_json()
     assert js["approximations"]["coupled"]["kl_to_exact"] == 0.0
     assert js["exact"]["mean_ll"] == pytest.approx(js["approximations"]["coupled"]["mean_ll"])
-    assert set(js["exact"]) == {"mean_ll", "coverage", "spread_deg", "objects"}
+    assert set(js["exact"]) == FIELDS - {"kl_to_exact", "tau"}
     # the same answers as a sequence, one per case
     seq = compare_approximations(cases, ["independent"], recursion=1, exact=[exact(c, 1) for c in cases],
                                  translation_steps=3, progress=False)

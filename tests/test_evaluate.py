@@ -128,15 +128,24 @@ def test_evaluate_cases_json_schema_and_values():
     cases = _oracle_cases()
     res = evaluate_cases(cases, recursion=1, translation_steps=3, progress=False)
     js = res.to_json()
-    assert set(js) == {"method", "recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"}
+    fields = {"mean_ll", "mean_ll_ci", "spread_deg", "spread_deg_ci", "coverage", "coverage_ci"}
+    assert set(js) == {"method", "recursion", "uniform_ll", "upper_bound", "objects"} | fields
     assert js["method"] == "kipode"
     assert js["recursion"] == 1 and js["uniform_ll"] == uniform_ll() and js["upper_bound"] == upper_bound(1)
     assert set(js["objects"]) == {"a", "b"}
-    for o in js["objects"].values():
-        assert set(o) == {"mean_ll", "n", "spread_deg", "coverage"}
-        assert set(o["coverage"]) == {"0.5", "0.9", "0.95"} and o["n"] == 3
+    for o in [js, *js["objects"].values()]:  # every number beside its 95 % interval
+        assert set(o) - {"n", "objects", "method", "recursion", "uniform_ll", "upper_bound"} == fields
+        assert set(o["coverage"]) == set(o["coverage_ci"]) == {"0.5", "0.9", "0.95"}
         assert all(0.0 <= v <= 1.0 for v in o["coverage"].values())
+        lo, hi = o["mean_ll_ci"]
+        assert lo <= o["mean_ll"] <= hi and o["spread_deg_ci"][0] <= o["spread_deg"] <= o["spread_deg_ci"][1]
+        assert all(c[0] <= o["coverage"][a] <= c[1] for a, c in o["coverage_ci"].items())
+    assert all(o["n"] == 3 for o in js["objects"].values())
     json.loads(json.dumps(js))  # plain JSON
+    # the per-crop values, on request, are the ones the means average
+    crops = res.to_json(crops=True)["crops"]
+    assert crops["a"]["log_likelihood"] == res.objects["a"].log_likelihoods
+    assert sum(crops["b"]["log_likelihood"]) / 3 == pytest.approx(js["objects"]["b"]["mean_ll"])
     # the dataset score is the mean of the objects' scores, each between uniform-ish and the bound
     assert js["mean_ll"] == pytest.approx((js["objects"]["a"]["mean_ll"] + js["objects"]["b"]["mean_ll"]) / 2)
     assert uniform_ll() < js["mean_ll"] <= upper_bound(1)
@@ -268,17 +277,23 @@ def test_cli_evaluate_compares_approximations_against_the_exact_answer(tmp_path,
     assert {"recursion", "uniform_ll", "upper_bound", "mean_ll", "objects"} <= set(js)
     names = ["coupled", "independent", "tau=8", "calibrated", "robust"]
     assert list(js["approximations"]) == names
-    fields = {"mean_ll", "coverage", "spread_deg", "kl_to_exact", "tau", "objects"}
+    fields = {"mean_ll", "mean_ll_ci", "coverage", "coverage_ci", "spread_deg", "spread_deg_ci",
+              "kl_to_exact", "tau", "objects"}
     for v in js["approximations"].values():
         assert set(v) == fields and set(v["coverage"]) == {"0.5", "0.9", "0.95"}
         assert v["kl_to_exact"] is not None and v["kl_to_exact"] >= 0  # the exact answer is the reference
         assert list(v["objects"]) == ["box", "clamp"]
-        assert all(set(o) == fields - {"objects"} for o in v["objects"].values())
+        assert all(set(o) == fields - {"objects"} | {"n"} for o in v["objects"].values())
     assert js["approximations"]["coupled"]["mean_ll"] == js["mean_ll"]
     taus = {name: v["tau"] for name, v in js["approximations"].items()}
     assert taus["coupled"] is None and taus["robust"] is None and taus["tau=8"] == 8.0
     assert 1.0 <= taus["calibrated"] <= 16.0 and taus["calibrated"] == js["calibration"]["tau_mean_ll"]
     assert js["calibration"]["validation_crops"] == 2 and js["exact"]["mean_ll"] > uniform_ll()
+    # every pair's paired difference on the same crops, earlier minus later
+    assert len(js["paired"]) == 10 and set(js["paired"]["coupled - independent"]) == {"mean", "ci"}
+    d = js["paired"]["coupled - independent"]
+    assert d["mean"] == pytest.approx(js["mean_ll"] - js["approximations"]["independent"]["mean_ll"])
+    assert d["ci"][0] <= d["mean"] <= d["ci"][1]
     # without an exact answer: no KL, the same keys
     rc = main(base + ["--oracle", "2", "--approx", "independent", "robust", "--json", str(out)])
     assert rc == 0
@@ -317,3 +332,21 @@ def test_the_protocol_takes_callable_approximations():
     assert len(sweep.mean_ll) == 2
     with pytest.raises(ValueError, match="approx: 'calibrated' is a tau fitted"):
         evaluate_cases(cases, approx="calibrated", **kw)
+
+
+def test_the_json_records_a_synthetic_seeds_role_and_warns_off_test_seeds(tmp_path, capsys):
+    """Seed 1 chose the shipped model (data/seeds.toml): the command says so on the terminal and in
+    the JSON."""
+    import argparse
+
+    from kipode.cli.evaluate import _seed_role, _write_json
+
+    args = argparse.Namespace(dataset="synthetic", seed=1)
+    assert _seed_role(args) == "model-selection"
+    assert "seed 1 has the role 'model-selection'" in capsys.readouterr().err
+    _write_json({"mean_ll": 1.0}, str(tmp_path / "a.json"), args)
+    written = json.loads((tmp_path / "a.json").read_text())
+    assert written == {"mean_ll": 1.0, "seed": 1, "seed_role": "model-selection"}
+    assert _seed_role(argparse.Namespace(dataset="synthetic", seed=13)) == "test"
+    assert capsys.readouterr().err == ""
+    assert _seed_role(argparse.Namespace(dataset=str(tmp_path), seed=1)) is None  # a dataset on disk

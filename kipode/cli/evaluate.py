@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from kipode.data.testset import synthetic_test_set
 from kipode.evaluate import make_cases
 from kipode.keypoints import object_keypoints
 from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
+from kipode.seeds import seed_role, seed_served
 from kipode.so3 import check_recursion
 
 __all__ = ["add_parser", "add_arguments", "run"]
@@ -80,6 +82,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="translation grid points per image axis over 10 mm (default: %(default)s, "
                              "the paper's 11 x 11)")
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON here")
+    parser.add_argument("--crops", action="store_true",
+                        help="with --json: also write every crop's log-likelihood, credible mass and spread")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return parser
 
@@ -99,7 +103,22 @@ def _split_per_object(cases, n_test: int):
     return test, rest
 
 
-def _write_json(js: dict, path: str) -> None:
+def _seed_role(args: argparse.Namespace) -> str | None:
+    """The synthetic test seed's role (data/seeds.toml), warned about on the terminal when it is not
+    "test"; ``None`` for a dataset on disk."""
+    if args.dataset != "synthetic":
+        return None
+    role = seed_role(args.seed)
+    if role != "test":
+        print(f"warning: seed {args.seed} has the role {role!r} in data/seeds.toml "
+              f"({seed_served(args.seed)}); numbers on it are not an honest test estimate: use a test seed",
+              file=sys.stderr)
+    return role
+
+
+def _write_json(js: dict, path: str, args: argparse.Namespace) -> None:
+    if args.dataset == "synthetic":
+        js = {**js, "seed": int(args.seed), "seed_role": seed_role(args.seed)}
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(js, indent=2) + "\n")
@@ -131,9 +150,9 @@ def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, roo
           f"({1000 * result.seconds / n:.0f} ms per image)")
     if args.json:
         # One process made these numbers (under torchrun, rank 0 alone evaluates an IPDF model).
-        js = dict(result.to_json(), processes=1,
+        js = dict(result.to_json(crops=args.crops), processes=1,
                   seconds={"data": t_data, "crops": t_crops, "distributions": result.seconds})
-        _write_json(js, args.json)
+        _write_json(js, args.json, args)
     return 0
 
 
@@ -170,6 +189,8 @@ def run(args: argparse.Namespace) -> int:
     ctx = distributed.setup("cpu")  # under torchrun: each process scores its block of the cases
     progress = progress and ctx.main  # one set of progress bars
     if args.dataset == "synthetic":
+        if ctx.main:
+            _seed_role(args)
         with distributed.main_first():  # rank 0 renders the test set, the others then read it
             root = synthetic_test_set(args.seed, args.images_per_object + n_cal, progress=progress)
     else:
@@ -251,14 +272,16 @@ def run(args: argparse.Namespace) -> int:
           f"({1000 * secs / len(cases):.0f} ms per image, {len(comparison.names)} approximation(s)"
           f"{' and the calibration fit' if n_cal else ''})")
     if args.json:
-        full = comparison.to_json()
-        js = result.to_json()
+        full = comparison.to_json(crops=args.crops)
+        js = result.to_json(crops=args.crops)
         js["approximations"] = full["approximations"]
+        if len(comparison.names) > 1:
+            js["paired"] = full["paired"]
         if laws is not None:
             js["exact"] = full["exact"]
         if n_cal:
             js["calibration"] = {**full["calibration"], "validation_crops": len(val_cases)}
         js["seconds"] = {"data": t_data, "crops_and_heatmaps": t_heat, "distributions": secs}
         js["processes"] = ctx.world
-        _write_json(js, args.json)
+        _write_json(js, args.json, args)
     return 0
