@@ -104,5 +104,6 @@ NOT_YET = {"10_ipdf_baseline": "issue 30 rewrites lesson 10's comparison and pro
 def test_every_prose_number_is_printed_by_a_cell(notebook):
     missing = unprinted_numbers(notebook)
     assert not missing, (f"{notebook.name}: {len(missing)} decimal numbers in the prose that no cell of "
-                         "the notebook prints (print them from the cell that computes them, from kipode.paper, "
-                         "or from the committed JSON that holds them):\n  " + "\n  ".join(missing))
+                         "the notebook prints (print them from the cell that computes them, from "
+                         "kipode.paper, or from the committed JSON that holds them):\n  "
+                         + "\n  ".join(missing))
