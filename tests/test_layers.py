@@ -36,8 +36,11 @@ LAYERS: list[tuple[str, ...]] = [
     ("kipode.baselines",),
     ("kipode.checkpoint",),
     ("kipode.oracle",),
+    # several views fused (the grids, normalisation and approximations of one view; data.crops' Gaussians)
+    ("kipode.multiview",),
     ("kipode.cases",),
     ("kipode.evaluate",),
+    ("kipode.methods",),
     ("kipode.calibration",),
     ("kipode.compare",),
     ("kipode.train",),
