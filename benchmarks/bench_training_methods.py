@@ -27,6 +27,7 @@ import torch  # noqa: E402
 
 from kipode.baselines.ipdf import IPDF, predict_distributions  # noqa: E402
 from kipode.distribution import rotation_distribution  # noqa: E402
+from kipode.methods import IPDFMethod  # noqa: E402
 from kipode.model import KeypointUNet, predict_log_heatmaps  # noqa: E402
 from kipode.so3 import random_rotations  # noqa: E402
 from kipode.train import TrainState, train_step  # noqa: E402
@@ -67,8 +68,9 @@ def main() -> None:
     rows = [("kipode U-Net (Eq. 7)", s_unet)]
     for q in (1, 2):
         torch.manual_seed(0)
-        rows.append((f"IPDF, {72 * 8**q + 1} queries", time_steps(IPDF(OBJ_IDS, width=0.5), data, steps,
-                                                                ipdf_queries_recursion=q)))
+        net = IPDF(OBJ_IDS, width=0.5)
+        rows.append((f"IPDF, {72 * 8**q + 1} queries", time_steps(net, data, steps,
+                                                                method=IPDFMethod(net, queries_recursion=q))))
     print(f"training, batch {B}, {r} x {r} crops, width 0.5, float32, {torch.get_num_threads()} threads:")
     for name, s in rows:
         print(f"  {name:<24} {s:6.3f} s/step  {B / s:6.1f} images/s  ratio to the U-Net {s / s_unet:5.2f}")

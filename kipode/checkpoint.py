@@ -67,16 +67,18 @@ FORMAT = "kipode-checkpoint"
 FORMAT_VERSION = 1
 DEFAULT_MODEL_NAME = "default.pt"
 _REQUIRED_META = ("objects", "crop_size", "width")
-#: What else each method's metadata holds (an IPDF network has no keypoints, but its ``"ipdf"`` options).
-_REQUIRED_BY_METHOD = {"kipode": ("keypoints", "n_keypoints"), "ipdf": ("ipdf",)}
+#: The network class of each method a checkpoint can name (``meta["method"]``). Each class says what
+#: its metadata holds besides the common fields (``REQUIRED_META``), builds itself from it
+#: (``from_metadata``) and writes its fields (``method_metadata``): no method is special-cased here.
+NETWORKS = {cls.method: cls for cls in (KeypointUNet, IPDF)}
 
 
 def _missing_meta(meta: Mapping) -> list[str]:
     """The keys ``meta`` lacks for its method (``"kipode"`` when it names none)."""
-    method = meta.get("method", "kipode")
-    if method not in _REQUIRED_BY_METHOD:
-        return [f"method (one of {sorted(_REQUIRED_BY_METHOD)}, got {method!r})"]
-    return [k for k in _REQUIRED_META + _REQUIRED_BY_METHOD[method] if k not in meta]
+    method = meta.get("method", KeypointUNet.method)
+    if method not in NETWORKS:
+        return [f"method (one of {sorted(NETWORKS)}, got {method!r})"]
+    return [k for k in _REQUIRED_META + NETWORKS[method].REQUIRED_META if k not in meta]
 
 
 class CheckpointError(ValueError):
@@ -115,30 +117,9 @@ def model_metadata(model, keypoints: dict | None, *, crop_size: int, names: dict
     """
     names = names or {}
     objects = [{"name": str(names.get(i, f"obj_{i:06d}")), "obj_id": int(i)} for i in model.obj_ids]
-    if getattr(model, "method", "kipode") == "ipdf":
-        meta = {"method": "ipdf", "objects": objects, "crop_size": int(crop_size), "width": model.width,
-                "ipdf": model.config(), "kipode_version": __version__, "torch_version": torch.__version__}
-        meta.update(extra)
-        return meta
-    missing = [i for i in model.obj_ids if i not in keypoints]
-    if missing:
-        raise ValueError(f"keypoints: no keypoints for object ids {missing}")
-    kp = {}
-    for i in model.obj_ids:
-        k = torch.as_tensor(keypoints[i], dtype=torch.float64)
-        if tuple(k.shape) != (model.n_keypoints, 3):
-            raise ValueError(f"keypoints[{i}]: expected shape ({model.n_keypoints}, 3), got {tuple(k.shape)}")
-        kp[str(i)] = [[float(c) for c in row] for row in k.tolist()]
-    meta = {
-        "method": "kipode",
-        "objects": objects,
-        "keypoints": kp,
-        "n_keypoints": model.n_keypoints,
-        "crop_size": int(crop_size),
-        "width": model.width,
-        "kipode_version": __version__,
-        "torch_version": torch.__version__,
-    }
+    own = model.method_metadata(keypoints)  # keypoints for Ki-Pode, the MLP's options for IPDF
+    meta = {"method": model.method, "objects": objects, **own, "crop_size": int(crop_size),
+            "width": model.width, "kipode_version": __version__, "torch_version": torch.__version__}
     meta.update(extra)
     return meta
 
@@ -281,7 +262,8 @@ def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu
     except (KeyError, TypeError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{path}: the metadata is missing or not valid JSON ({err})") from err
     if isinstance(meta, dict):
-        meta.setdefault("method", "kipode")  # checkpoints written before IPDF existed are Ki-Pode's
+        # checkpoints written before IPDF existed are Ki-Pode's
+        meta.setdefault("method", KeypointUNet.method)
     missing = _missing_meta(meta)
     if missing:
         raise CheckpointError(f"{path}: the metadata lacks {missing}")
@@ -318,21 +300,14 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
                                     "or pass a checkpoint path")
     ckpt = load_checkpoint(path)
     meta = ckpt["meta"]
-    ipdf = meta.get("method", "kipode") == "ipdf"
     try:
-        obj_ids = [int(o["obj_id"]) for o in meta["objects"]]
-        if ipdf:
-            model = IPDF(obj_ids, **dict(meta["ipdf"], width=float(meta["width"])))
-        else:
-            model = KeypointUNet(obj_ids, int(meta["n_keypoints"]), width=float(meta["width"]))
+        model = NETWORKS[meta["method"]].from_metadata(meta)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: the metadata does not describe a valid network ({err})") from err
-    if not ipdf:
-        kp = meta["keypoints"]
-        bad = [i for i in obj_ids if str(i) not in kp or len(kp[str(i)]) != model.n_keypoints]
-        if bad:
-            raise CheckpointError(f"{path}: the metadata has no {model.n_keypoints} keypoints for "
-                                  f"objects {bad}")
+    try:
+        model.check_metadata(meta)
+    except ValueError as err:
+        raise CheckpointError(f"{path}: {err}") from err
     own = model.state_dict()
     missing = sorted(set(own) - set(ckpt["state_dict"]))
     unexpected = sorted(set(ckpt["state_dict"]) - set(own))
@@ -341,9 +316,8 @@ def load_model(path: str | Path | None = None, *, device: str | torch.device = "
         detail = (f"missing {missing[:4]}, unexpected {unexpected[:4]}, "
                   f"wrong shape {[(k, tuple(ckpt['state_dict'][k].shape)) for k in wrong[:3]]}")
         raise CheckpointError(f"{path}: the tensors do not match the network its metadata describes "
-                              f"({meta.get('method', 'kipode')}, width={meta['width']}, "
-                              f"{len(obj_ids)} objects, "
-                              f"{meta['ipdf'] if ipdf else 'N=' + str(meta['n_keypoints'])}): {detail}")
+                              f"({meta['method']}, width={meta['width']}, {len(model.obj_ids)} objects, "
+                              f"{model.architecture()}): {detail}")
     model.load_state_dict(ckpt["state_dict"])
     for k, v in model.state_dict().items():
         if v.is_floating_point() and not bool(torch.isfinite(v).all()):
@@ -369,11 +343,10 @@ def check_same_network(meta: dict, path: str | Path, model: KeypointUNet, crop_s
         ValueError: naming the first of the method, ``crop_size``, ``width``, ``n_keypoints`` (IPDF:
             its options) and the object ids that differs, with the checkpoint's value and this run's.
     """
-    method = getattr(model, "method", "kipode")
-    if meta.get("method", "kipode") != method:
-        raise ValueError(f"{path}: is a {meta.get('method', 'kipode')} network, this run trains {method}")
-    extra = (("ipdf", model.config()),) if method == "ipdf" else (("n_keypoints", model.n_keypoints),)
-    for key, want in (("crop_size", crop_size), ("width", model.width)) + extra:
+    theirs = meta.get("method", KeypointUNet.method)
+    if theirs != model.method:
+        raise ValueError(f"{path}: is a {theirs} network, this run trains {model.method}")
+    for key, want in (("crop_size", crop_size), ("width", model.width), *model.architecture().items()):
         if meta[key] != want:
             raise ValueError(f"{path}: was trained with {key}={meta[key]}, this run has {want}")
     ids = [o["obj_id"] for o in meta["objects"]]
@@ -464,14 +437,10 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
     dst = Path(dst)
     model, meta = load_model(src)
     history = dict(meta.get("history", {}))
-    if "sigma" in meta and "entropy_floor" in history and meta.get("method", "kipode") == "kipode":
+    if "sigma" in meta and history.get("entropy_floor") is not None:  # a heatmap loss's floor (Eq. 7)
         history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)
         meta = dict(meta, history=history)
     save_checkpoint(dst, model, meta, half=half)
-    if meta.get("method", "kipode") == "ipdf":
-        plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"), title="kipode IPDF training",
-                     loss_label="IPDF query loss (nats)")
-    else:
-        plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"))
+    plot_history(history, dst.with_name(f"{dst.stem}_loss_curve.png"), **model.plot_labels)
     atomic_write_text(dst.with_name(f"{dst.stem}_history.json"), json.dumps(history, indent=1))
     return dst

@@ -229,6 +229,11 @@ class KeypointUNet(nn.Module):
         ((2, 4, 32, 32), 1.0)
     """
 
+    #: The method its checkpoints name (``meta["method"]``; :data:`kipode.checkpoint.NETWORKS`).
+    method = "kipode"
+    #: What a checkpoint's metadata holds for this network besides its objects, crop size and width.
+    REQUIRED_META = ("keypoints", "n_keypoints")
+
     def __init__(self, obj_ids: Sequence[int], n_keypoints: int = 16, *, width: float = 1.0):
         super().__init__()
         obj_ids = [int(i) for i in obj_ids]
@@ -264,6 +269,47 @@ class KeypointUNet(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
         self.object_index = ObjectIndex(obj_ids)
+
+    @classmethod
+    def from_metadata(cls, meta: dict) -> KeypointUNet:
+        """The untrained network a checkpoint's metadata describes (``objects``, ``n_keypoints``,
+        ``width``)."""
+        obj_ids = [int(o["obj_id"]) for o in meta["objects"]]
+        return cls(obj_ids, int(meta["n_keypoints"]), width=float(meta["width"]))
+
+    def architecture(self) -> dict:
+        """What, besides the width, two checkpoints must share to hold the same network."""
+        return {"n_keypoints": self.n_keypoints}
+
+    def method_metadata(self, keypoints: dict | None) -> dict:
+        """The metadata fields of this method: every object's ``(N, 3)`` keypoints (metres, as lists
+        keyed by the obj_id's string) and ``n_keypoints``.
+
+        Raises:
+            ValueError: ``keypoints`` lacks an object of the network, or one has another shape.
+        """
+        keypoints = keypoints or {}
+        missing = [i for i in self.obj_ids if i not in keypoints]
+        if missing:
+            raise ValueError(f"keypoints: no keypoints for object ids {missing}")
+        kp = {}
+        for i in self.obj_ids:
+            k = torch.as_tensor(keypoints[i], dtype=torch.float64)
+            if tuple(k.shape) != (self.n_keypoints, 3):
+                raise ValueError(f"keypoints[{i}]: expected shape ({self.n_keypoints}, 3), "
+                                 f"got {tuple(k.shape)}")
+            kp[str(i)] = [[float(c) for c in row] for row in k.tolist()]
+        return {"keypoints": kp, "n_keypoints": self.n_keypoints}
+
+    def check_metadata(self, meta: dict) -> None:
+        """Raise a ``ValueError`` unless ``meta`` has ``n_keypoints`` keypoints for every object."""
+        kp = meta["keypoints"]
+        bad = [i for i in self.obj_ids if str(i) not in kp or len(kp[str(i)]) != self.n_keypoints]
+        if bad:
+            raise ValueError(f"the metadata has no {self.n_keypoints} keypoints for objects {bad}")
+
+    #: The loss curve's labels (:func:`kipode.viz_history.plot_history`'s keywords): its defaults.
+    plot_labels: dict = {}
 
     def head_blocks(self, obj_ids) -> torch.Tensor:
         """The head block index of each object id; a ``ValueError`` names unknown ids.

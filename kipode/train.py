@@ -54,10 +54,8 @@ import torch
 from torch.utils.data import Dataset
 
 from kipode import distributed
-from kipode._env import keep_freed_memory
 from kipode._io import atomic_write_text
 from kipode._rng import rng_state, seed_everything, set_rng_state
-from kipode.baselines import ipdf
 from kipode.checkpoint import (
     check_same_network,
     export_model,
@@ -68,16 +66,10 @@ from kipode.checkpoint import (
     save_checkpoint,
 )
 from kipode.config import TrainConfig, quick_config
-from kipode.data.crops import target_entropy
 from kipode.data.loading import EpochSampler, make_loader
 from kipode.data.training_set import TRAIN_SEED_OFFSET, VAL_SEED_OFFSET, make_datasets
-from kipode.model import (
-    KeypointUNet,
-    heatmap_loss,
-    heatmap_loss_from_logits,
-    load_imagenet_weights,
-    predict_log_heatmaps,
-)
+from kipode.methods import PoseMethod, method_for, method_for_run, new_method
+from kipode.model import KeypointUNet, load_imagenet_weights
 
 __all__ = [
     "TrainConfig",
@@ -233,14 +225,9 @@ class TrainState:
         self.history = meta.get("history", self.history)
 
 
-def method_of(model: torch.nn.Module) -> str:
-    """``"kipode"`` or ``"ipdf"``: the method of a network (or of the one a DDP wrapper holds)."""
-    return getattr(getattr(model, "module", model), "method", "kipode")
-
-
 def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype | None = None,
                memory_format: torch.memory_format = torch.contiguous_format,
-               ipdf_queries_recursion: int = 2) -> float:
+               method: PoseMethod | None = None) -> float:
     """One optimisation step on one batch: the loss of Eq. 7 (IPDF: its query loss), backward,
     AdamW, the schedule.
 
@@ -254,8 +241,8 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
         autocast_dtype: run the network under ``torch.autocast`` in this dtype (``torch.float16``
             or ``torch.bfloat16``); ``None``: float32.
         memory_format: the images' memory layout (``torch.channels_last`` on the CPU).
-        ipdf_queries_recursion: for an IPDF network, the level of the step's query grid
-            (:func:`kipode.baselines.ipdf.batch_loss`; the batch then needs ``"K"`` and ``"R"``).
+        method: the method whose loss is taken (:mod:`kipode.methods`; default: the one of
+            ``state.model`` with its default options). An IPDF batch also needs ``"K"`` and ``"R"``.
 
     Returns:
         The batch's loss in nats (before the step).
@@ -267,18 +254,8 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
     device = next(model.parameters()).device
     images = batch["image"].to(device, non_blocking=True).float()
     images = images.contiguous(memory_format=memory_format)  # (B, 3, r, r)
-    is_ipdf = method_of(model) == "ipdf"
-    with torch.autocast(device_type=device.type, dtype=autocast_dtype or torch.float16,
-                        enabled=autocast_dtype is not None):
-        if is_ipdf:
-            loss = ipdf.batch_loss(model, images, batch, queries_recursion=ipdf_queries_recursion)
-        elif model is state.model:  # one process: Eq. 7 from the head's scores, no log-heatmap kept
-            out = model.logits(images, batch["obj_id"].to(device))
-        else:  # a DDP wrapper syncs gradients only through its forward (the log-heatmaps)
-            out = model(images, batch["obj_id"].to(device))
-    if not is_ipdf:  # Eq. 7 outside autocast: the log-softmax stays float32
-        target = batch["target"].to(device, non_blocking=True).float()  # (B, N, r, r)
-        loss = heatmap_loss_from_logits(out, target) if model is state.model else heatmap_loss(out, target)
+    method = method or method_for(state.model)
+    loss = method.loss(images, batch, net=model, autocast_dtype=autocast_dtype)
     if not torch.isfinite(loss):
         raise FloatingPointError(f"loss became {float(loss)} at step {state.step}; lower --lr")
     opt.zero_grad(set_to_none=True)
@@ -294,54 +271,36 @@ def train_step(state: TrainState, batch: Mapping, *, autocast_dtype: torch.dtype
 # ----------------------------------------------------------------------------- validation
 
 
-def validate(model: KeypointUNet, items: Sequence[dict], keypoints: dict, *, recursion: int = 2,
+def validate(method: PoseMethod, items: Sequence[dict], *, recursion: int = 2,
              names: dict | None = None) -> dict:
     """The paper's metric on a few crops: meanLL per object and averaged over objects.
 
-    The crops' heatmaps come from ``model``; the metric from the evaluation protocol
-    (:func:`kipode.evaluate.evaluate_cases`, the grid computed densely at every recursion). An IPDF
-    network's distributions come from :func:`kipode.baselines.ipdf.evaluate_ipdf`.
+    The method scores the crops with the evaluation protocol (:meth:`kipode.methods.PoseMethod.evaluate`,
+    Ki-Pode's heatmaps and Eq. 6 on the grid computed densely, IPDF's own density) at ``recursion``.
 
     Args:
-        model: the network (a ``KeypointUNet`` or an IPDF network).
+        method: the method (:func:`kipode.methods.method_for` of a network and its keypoints).
         items: crop dicts with ``"image"`` ``(3, r, r)``, ``"obj_id"``, ``"K"`` ``(3, 3)``, ``"R"``
             ``(3, 3)``, ``"t_est"`` ``(3,)`` metres and optionally ``"t"`` (the log-likelihood only
             reads ``R`` and ``t_est``).
-        keypoints: ``{obj_id: (N, 3)}`` metres.
         recursion: HEALPix recursion of the rotation grid (paper: 3).
         names: optional ``{obj_id: name}`` for the per-object keys.
 
     Returns:
-        ``{"mean_ll": float, "objects": {name: float}, "n": int, "seconds": float,
-        "infer_images_per_s": float}``.
+        ``{"mean_ll": float, "mean_ll_ci": [lo, hi], "objects": {name: float}, "n": int,
+        "seconds": float, "infer_images_per_s": float}`` (the interval: bootstrap 95 %, crops
+        resampled within objects).
 
     Raises:
         ValueError: for an empty ``items``, or a NaN or infinite log-likelihood.
     """
-    from kipode.evaluate import EvalCase, evaluate_cases
-
     if len(items) == 0:
         raise ValueError("items: the validation set is empty")
-    names = names or {}
     t0 = time.perf_counter()
-    if method_of(model) == "ipdf":  # IPDF's own density on the same grid, scored the same way
-        was_training = model.training
-        result = ipdf.evaluate_ipdf(model, items, recursion=recursion, names=names, progress=False)
-        model.train(was_training)
-        seconds = time.perf_counter() - t0
-        return {"mean_ll": float(result.mean_ll), "objects": result.per_object_mean_ll(), "n": len(items),
-                "seconds": seconds, "infer_images_per_s": len(items) / max(seconds, 1e-9)}
-    images = torch.stack([torch.as_tensor(it["image"]) for it in items])
-    ids = torch.tensor([int(it["obj_id"]) for it in items])
-    log_h = predict_log_heatmaps(model, images, ids).cpu()  # (B, N, r, r)
-    t_infer = time.perf_counter() - t0
-    cases = [EvalCase(name=str(names.get(i, i)), log_heatmaps=lh, keypoints=torch.as_tensor(keypoints[i]),
-                      K=torch.as_tensor(it["K"]), t_est=torch.as_tensor(it["t_est"]),
-                      R=torch.as_tensor(it["R"]), t=torch.as_tensor(it["t"] if "t" in it else it["t_est"]))
-             for it, lh, i in zip(items, log_h, ids.tolist())]
-    result = evaluate_cases(cases, recursion=recursion, progress=False, dense_max=recursion)
-    return {"mean_ll": float(result.mean_ll), "objects": result.per_object_mean_ll(), "n": len(items),
-            "seconds": time.perf_counter() - t0, "infer_images_per_s": len(items) / max(t_infer, 1e-9)}
+    result, t_infer = method.evaluate(items, recursion=recursion, names=names or {})
+    return {"mean_ll": float(result.mean_ll), "mean_ll_ci": result.mean_ll_interval().to_json(),
+            "objects": result.per_object_mean_ll(), "n": len(items), "seconds": time.perf_counter() - t0,
+            "infer_images_per_s": len(items) / max(t_infer, 1e-9)}
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -352,6 +311,7 @@ class _Run:
     """What stays fixed while :func:`fit` runs: its options, outputs, validation set and log."""
 
     config: TrainConfig
+    method: PoseMethod
     out: Path
     keypoints: dict
     names: dict
@@ -386,19 +346,14 @@ def _write_model(state: TrainState, run: _Run, *, final: bool = False, plot: boo
     if plot and run.config.plot:
         from kipode.viz_history import plot_history
 
-        if method_of(state.model) == "ipdf":
-            plot_history(state.history, run.out / "loss_curve.png", title="kipode IPDF training",
-                         loss_label="IPDF query loss (nats)")
-        else:
-            plot_history(state.history, run.out / "loss_curve.png")
+        plot_history(state.history, run.out / "loss_curve.png", **state.model.plot_labels)
 
 
 def _run_validation(state: TrainState, run: _Run) -> None:
     if not run.val_items or not run.main:
         return
     try:
-        res = validate(state.model, run.val_items, run.keypoints, recursion=run.config.val_recursion,
-                       names=run.names)
+        res = validate(run.method, run.val_items, recursion=run.config.val_recursion, names=run.names)
     except Exception as err:  # noqa: BLE001 - a failing metric must not end a long training run
         run.log(f"validation failed at step {state.step} ({type(err).__name__}: {err}); training goes on")
         return
@@ -503,12 +458,11 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     total_steps = steps_per_epoch * config.epochs
     if config.max_steps is not None:
         total_steps = min(total_steps, config.max_steps)
+    method = method_for_run(model, config, keypoints)  # the loss, its floor and validation
     history = {"train": [], "val": [], "val_recursion": config.val_recursion,
                # Entropy of the discretised 2-D Gaussian targets, summed over the keypoints.
-               "entropy_floor": target_entropy(float(config.sigma), model.n_keypoints)
-               if method_of(model) == "kipode" else None,
+               "entropy_floor": method.loss_floor(config.sigma),
                "train_images_per_s": None, "infer_images_per_s": None, "seconds": 0.0}
-    keep_freed_memory()  # each step's activations reuse the last step's memory (no page faults)
     state = TrainState.start(model, lr=config.lr, weight_decay=config.weight_decay, total_steps=total_steps,
                              steps_per_epoch=steps_per_epoch, use_scaler=use_scaler, history=history)
     last_path = _last_checkpoint(config)
@@ -518,7 +472,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
             f"of {steps_per_epoch})")
     elif config.resume:
         log(f"--resume: no checkpoint at {last_path} yet, starting afresh")
-    run = _Run(config, out, keypoints, names or {}, val_items or [],
+    run = _Run(config, method, out, keypoints, names or {}, val_items or [],
                json.loads(json.dumps(dataclasses.asdict(config), default=str)), log,
                started=time.monotonic(), seconds_before=float(state.history.get("seconds", 0.0)),
                main=ctx.main)
@@ -537,7 +491,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
                disable=not config.progress or not ctx.main)
     try:
         _train_epochs(state, run, train_set, bar, autocast_dtype=autocast_dtype, memory_format=memory_format,
-                      ipdf_queries_recursion=config.ipdf_queries_recursion)
+                      method=method)
     finally:
         bar.close()
     state.history["seconds"] = run.seconds()
@@ -574,11 +528,7 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     log(f"{len(train_set)} training crops, {len(val_items)} validation crops, objects "
         f"{[names[i] for i in sorted(keypoints)]} ({time.perf_counter() - t0:.1f} s)")
     seed_everything(config.seed)
-    if config.method == "ipdf":
-        model = ipdf.IPDF(sorted(keypoints), width=config.width, hidden=config.ipdf_hidden,
-                          layers=config.ipdf_layers, frequencies=config.ipdf_frequencies)
-    else:
-        model = KeypointUNet(sorted(keypoints), config.n_keypoints, width=config.width)
+    model = new_method(config, sorted(keypoints), keypoints).network
     if config.pretrained:
         load_imagenet_weights(model, config.pretrained)
     if config.init_backbone and not (config.resume and _last_checkpoint(config).is_file()):

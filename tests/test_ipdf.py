@@ -20,6 +20,7 @@ from kipode.baselines.ipdf import (
 from kipode.camera import crop_view_rotation, project
 from kipode.checkpoint import check_same_network, load_model, model_metadata, save_checkpoint
 from kipode.distribution import LOG_UNIFORM
+from kipode.methods import method_for
 from kipode.model import KeypointUNet
 from kipode.so3 import geodesic_distance, healpix_grid, random_rotations
 from kipode.train import TrainConfig, fit, validate
@@ -160,7 +161,7 @@ def test_an_untrained_network_scores_near_uniform_and_validate_agrees_with_evalu
     assert res.method == "ipdf" and res.approx is None and list(res.objects) == ["a", "b"]
     assert res.mean_ll == pytest.approx(LOG_UNIFORM, abs=1e-9)
     assert res.to_json()["method"] == "ipdf" and "method ipdf" in res.table()
-    v = validate(net, items, {}, recursion=1, names={1: "a", 2: "b"})
+    v = validate(method_for(net), items, recursion=1, names={1: "a", 2: "b"})
     assert v["mean_ll"] == pytest.approx(res.mean_ll, abs=1e-12) and v["n"] == 6
 
 

@@ -30,6 +30,7 @@ from kipode.data.crops import target_entropy
 from kipode.data.loading import collate
 from kipode.distribution import rotation_distribution
 from kipode.evaluate import EvalCase, evaluate_cases
+from kipode.methods import method_for
 from kipode.model import KeypointUNet, heatmap_loss, predict_log_heatmaps
 from kipode.train import (
     TrainConfig,
@@ -282,7 +283,8 @@ def test_validate_flat_heatmaps_give_the_uniform_score():
     with torch.no_grad():
         net.head.weight.zero_()
         net.head.bias.zero_()  # every heatmap flat: the rotation distribution is uniform
-    res = validate(net, [data[i] for i in range(4)], data.keypoints, recursion=0, names={1: "a", 2: "b"})
+    res = validate(method_for(net, keypoints=data.keypoints), [data[i] for i in range(4)], recursion=0,
+                   names={1: "a", 2: "b"})
     assert set(res["objects"]) == {"a", "b"} and res["n"] == 4
     assert res["mean_ll"] == pytest.approx(-math.log(math.pi**2), abs=1e-4)
 
@@ -293,7 +295,7 @@ def test_validate_equals_the_evaluation_protocol():
     for it in items[::2]:
         del it["t"]  # validation items may lack the true position: only R and t_est count
     net, names = _net(seed=3), {1: "a", 2: "b"}
-    res = validate(net, items, data.keypoints, recursion=1, names=names)
+    res = validate(method_for(net, keypoints=data.keypoints), items, recursion=1, names=names)
     assert res["n"] == 6 and res["seconds"] > 0 and res["infer_images_per_s"] > 0
     log_h = predict_log_heatmaps(net, torch.stack([it["image"] for it in items]),
                                  torch.tensor([it["obj_id"] for it in items]))

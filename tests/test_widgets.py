@@ -323,7 +323,7 @@ def test_session_bad_arguments(session):
 
 def test_session_default_records_are_the_synthetic_test_set(tmp_path, monkeypatch):
     """``records=None`` crops ``synthetic_test_set(seed, images_per_object)`` (a small set here)."""
-    import kipode.data.testset
+    import kipode.widgets
     from kipode.data.synthetic import write_dataset
     from kipode.objects import make_object
 
@@ -336,6 +336,6 @@ def test_session_default_records_are_the_synthetic_test_set(tmp_path, monkeypatc
         calls.append((seed, images_per_object))
         return tmp_path
 
-    monkeypatch.setattr(kipode.data.testset, "synthetic_test_set", fake)
+    monkeypatch.setattr(kipode.widgets, "synthetic_test_set", fake)  # the name the explorer imported
     s = ExplorerSession(seed=5, images_per_object=2, translation_steps=3)
     assert calls == [(5, 2)] and s.object_ids == (1,) and s.items[0]["image"].shape == (3, 64, 64)

@@ -142,10 +142,32 @@ class IPDF(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
+    #: What a checkpoint's metadata holds for this network besides its objects, crop size and width.
+    REQUIRED_META = ("ipdf",)
+    #: The loss curve's labels (:func:`kipode.viz_history.plot_history`'s keywords).
+    plot_labels = {"title": "kipode IPDF training", "loss_label": "IPDF query loss (nats)"}
+
     def config(self) -> dict:
         """The constructor's keywords besides ``obj_ids`` (stored in a checkpoint's metadata)."""
         return {"width": self.width, "hidden": self.hidden, "layers": self.layers,
                 "frequencies": self.frequencies}
+
+    @classmethod
+    def from_metadata(cls, meta: dict) -> IPDF:
+        """The untrained network a checkpoint's metadata describes (``objects``, ``ipdf``, ``width``)."""
+        obj_ids = [int(o["obj_id"]) for o in meta["objects"]]
+        return cls(obj_ids, **dict(meta["ipdf"], width=float(meta["width"])))
+
+    def architecture(self) -> dict:
+        """What, besides the width, two checkpoints must share to hold the same network."""
+        return {"ipdf": self.config()}
+
+    def method_metadata(self, keypoints: dict | None = None) -> dict:
+        """The metadata fields of this method: the MLP's options under ``"ipdf"`` (no keypoints)."""
+        return {"ipdf": self.config()}
+
+    def check_metadata(self, meta: dict) -> None:
+        """Nothing beyond what :meth:`from_metadata` reads."""
 
     def image_features(self, images: torch.Tensor, obj_ids) -> torch.Tensor:
         """The image's half of the first layer, ``(B, hidden)``, for images ``(B, 3, r, r)``."""

@@ -17,15 +17,15 @@ import time
 from pathlib import Path
 
 from kipode import distributed
-from kipode.baselines.ipdf import evaluate_ipdf
 from kipode.cases import select_items
-from kipode.checkpoint import check_objects_match, keypoints_from_meta, load_model
+from kipode.checkpoint import check_objects_match, keypoints_from_meta
 from kipode.compare import CALIBRATED, ApproximationComparison, compare_approximations, named_approximations
 from kipode.data.bop import BopDataset, dataset_objects
 from kipode.data.crops import CropDataset
 from kipode.data.testset import synthetic_test_set
 from kipode.evaluate import make_cases
 from kipode.keypoints import object_keypoints
+from kipode.methods import load_method
 from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
 from kipode.seeds import seed_role, seed_served
 from kipode.so3 import check_recursion
@@ -125,31 +125,32 @@ def _write_json(js: dict, path: str, args: argparse.Namespace) -> None:
     print(f"wrote {out}")
 
 
-def _run_ipdf(args: argparse.Namespace, model, meta: dict, dataset, objects, root: Path, *,
-              t_data: float) -> int:
-    """The protocol for an IPDF checkpoint: the same crops (cut around the same keypoints as
-    Ki-Pode's), grid and metric; the network's own density needs no approximation."""
+def _run_own_density(args: argparse.Namespace, method, dataset, objects, root: Path, *,
+                     t_data: float) -> int:
+    """The protocol for a method whose network gives the density itself (IPDF): the same crops
+    (cut around the same keypoints as Ki-Pode's), grid and metric; no approximation applies."""
     if list(args.approx) != ["coupled"] or args.calibration_images is not None:
-        raise ValueError(f"--approx, --calibration-images: {args.checkpoint} is an IPDF network, whose "
-                         "density is its own; approximations of the keypoint likelihood apply to Ki-Pode "
-                         "models only")
+        raise ValueError(f"--approx, --calibration-images: {args.checkpoint} is a {method.name} network, "
+                         "whose density is its own; approximations of the keypoint likelihood apply to "
+                         "Ki-Pode models only")
     # The crop boxes are drawn around the projected keypoints and the silhouette: the keypoints
     # Ki-Pode's models use (furthest points, N = 16, seed 0), so both methods see the same crops.
-    crops = _crop_dataset(list(dataset), object_keypoints(objects), int(meta["crop_size"]), args.seed)
+    crops = _crop_dataset(list(dataset), object_keypoints(objects), method.card.crop_size, args.seed)
     items, _ = select_items(crops, args.images_per_object)
     t1 = time.perf_counter()
     items = list(items)
     t_crops = time.perf_counter() - t1
-    result = evaluate_ipdf(model, items, recursion=args.recursion, names={o.obj_id: o.name for o in objects},
-                           symmetries={o.obj_id: o.symmetries() for o in objects}, seed=args.seed,
-                           progress=not args.no_progress)
+    result, _ = method.evaluate(items, recursion=args.recursion, names={o.obj_id: o.name for o in objects},
+                                symmetries={o.obj_id: o.symmetries() for o in objects}, seed=args.seed,
+                                progress=not args.no_progress)
     n = sum(o.n for o in result.objects.values())
-    print(f"kipode evaluate: IPDF model {args.checkpoint} on {root} ({args.split}), seed {args.seed}")
+    print(f"kipode evaluate: {method.name} model {args.checkpoint} on {root} ({args.split}), "
+          f"seed {args.seed}")
     print(result.table())
     print(f"time: data {t_data:.1f} s, crops {t_crops:.1f} s, network + distributions {result.seconds:.1f} s "
           f"({1000 * result.seconds / n:.0f} ms per image)")
     if args.json:
-        # One process made these numbers (under torchrun, rank 0 alone evaluates an IPDF model).
+        # One process made these numbers (under torchrun, rank 0 alone evaluates such a model).
         js = dict(result.to_json(crops=args.crops), processes=1,
                   seconds={"data": t_data, "crops": t_crops, "distributions": result.seconds})
         _write_json(js, args.json, args)
@@ -214,10 +215,11 @@ def run(args: argparse.Namespace) -> int:
             kind = "symmetric oracle" if args.oracle_symmetric else "oracle"
             source = f"{kind} heatmaps (sigma {args.oracle:g} px)"
     else:
-        model, meta = load_model(args.checkpoint)
+        method = load_method(args.checkpoint)
+        model, meta = method.network, method.meta
         check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
-        if meta.get("method", "kipode") == "ipdf":  # not sharded: under torchrun rank 0 does it all
-            return _run_ipdf(args, model, meta, dataset, objects, root, t_data=time.perf_counter() - t0) \
+        if not method.uses_approximations:  # its own density (IPDF); not sharded: rank 0 does it all
+            return _run_own_density(args, method, dataset, objects, root, t_data=time.perf_counter() - t0) \
                 if ctx.main else 0
         keypoints = keypoints_from_meta(meta)
         crop_size = int(meta.get("crop_size", 64))
