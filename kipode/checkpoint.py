@@ -58,6 +58,7 @@ __all__ = [
     "load_model",
     "model_metadata",
     "keypoints_from_meta",
+    "training_budget",
     "check_same_network",
     "init_from_checkpoint",
     "export_model",
@@ -122,6 +123,44 @@ def model_metadata(model, keypoints: dict | None, *, crop_size: int, names: dict
             "width": model.width, "kipode_version": __version__, "torch_version": torch.__version__}
     meta.update(extra)
     return meta
+
+
+def training_budget(*, steps: int, batch_size: int, images: int | None, seconds: float,
+                    precision: str, init: Mapping | None = None, init_path: str | None = None,
+                    same_images: bool = False) -> dict:
+    """A model's training budget, as its checkpoint records it (``meta["budget"]``; issue 30's ledger).
+
+    ``run`` is this run's own: ``steps``, ``crops_seen`` (steps times the global batch), ``images``
+    (distinct training images, ``None`` when unknown), ``seconds`` on the machine that trained it
+    and the ``precision``. ``total`` adds the budget of the checkpoint the run started from
+    (``init``: that checkpoint's metadata; its ``budget["total"]``), so a staged model's budget
+    covers all its stages: ``None`` when the starting checkpoint records none (``init_budget_known``
+    says which). ``init`` names that checkpoint's file (``init_path``), never a temporary folder.
+    Distinct images add up across stages unless they read the same images (``same_images``: one
+    dataset folder that the stages extend, as the default recipe's do), where the larger count holds.
+
+    Example:
+        >>> b = training_budget(steps=100, batch_size=32, images=50, seconds=60.0, precision="bf16")
+        >>> b["run"]["crops_seen"], b["total"]["steps"], b["init"]
+        (3200, 100, None)
+    """
+    run = {"steps": int(steps), "crops_seen": int(steps) * int(batch_size),
+           "images": None if images is None else int(images), "seconds": float(seconds),
+           "precision": str(precision)}
+    budget = {"run": run, "init": None if init_path is None else Path(init_path).name,
+              "init_budget_known": True, "total": dict(run)}
+    if init_path is not None:
+        before = (init or {}).get("budget", {}).get("total") if isinstance(init, Mapping) else None
+        if before is None:
+            budget.update(init_budget_known=False, total=None)
+        else:
+            budget["total"] = {k: (None if before.get(k) is None or run[k] is None else before[k] + run[k])
+                               for k in ("steps", "crops_seen", "images", "seconds")}
+            if same_images and budget["total"]["images"] is not None:
+                budget["total"]["images"] = max(before["images"], run["images"])
+            budget["total"]["precision"] = run["precision"] if before.get("precision") == run["precision"] \
+                else "mixed"
+    return budget
 
 
 def keypoints_from_meta(meta: dict) -> dict[int, torch.Tensor]:

@@ -64,6 +64,7 @@ from kipode.checkpoint import (
     load_checkpoint,
     model_metadata,
     save_checkpoint,
+    training_budget,
 )
 from kipode.config import TrainConfig, quick_config
 from kipode.data.loading import EpochSampler, make_loader
@@ -321,15 +322,33 @@ class _Run:
     started: float  # time.monotonic() when this process started training
     seconds_before: float  # training seconds of the run before a resume
     main: bool = True  # this process writes the files and validates (rank 0 under torchrun)
+    images: int | None = None  # distinct training images
+    init_meta: dict | None = None  # the metadata of the checkpoint the run started from
 
     def meta(self, state: TrainState, **extra) -> dict:
-        return model_metadata(state.model, self.keypoints, crop_size=self.config.crop_size, names=self.names,
-                              sigma=float(self.config.sigma), step=state.step, epoch=state.epoch,
+        c = self.config
+        init_path = c.init or c.init_backbone or None
+        init_args = (self.init_meta or {}).get("args") or {}
+        budget = training_budget(steps=state.step, batch_size=c.batch_size, images=self.images,
+                                 seconds=self.seconds(), precision=c.precision, init=self.init_meta,
+                                 init_path=init_path, same_images=init_args.get("dataset") == c.dataset)
+        return model_metadata(state.model, self.keypoints, crop_size=c.crop_size, names=self.names,
+                              sigma=float(c.sigma), step=state.step, epoch=state.epoch,
                               step_in_epoch=state.step_in_epoch, history=state.history, args=self.args,
-                              **extra)
+                              budget=budget, **extra)
 
     def seconds(self) -> float:
         return self.seconds_before + time.monotonic() - self.started
+
+
+def _distinct_images(train_set: Dataset) -> int | None:
+    """The number of distinct ``(scene_id, im_id)`` images behind a crop dataset's records (``None``
+    when its records do not say)."""
+    records = getattr(train_set, "records", None)
+    try:
+        return len({(int(r.scene_id), int(r.im_id)) for r in records})
+    except (AttributeError, TypeError):
+        return None
 
 
 def _write_last(state: TrainState, run: _Run) -> None:
@@ -472,10 +491,12 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
             f"of {steps_per_epoch})")
     elif config.resume:
         log(f"--resume: no checkpoint at {last_path} yet, starting afresh")
+    init_path = config.init or config.init_backbone
     run = _Run(config, method, out, keypoints, names or {}, val_items or [],
                json.loads(json.dumps(dataclasses.asdict(config), default=str)), log,
                started=time.monotonic(), seconds_before=float(state.history.get("seconds", 0.0)),
-               main=ctx.main)
+               main=ctx.main, images=_distinct_images(train_set),
+               init_meta=load_checkpoint(init_path)["meta"] if init_path else None)
 
     if state.step >= total_steps:
         log(f"nothing to do: the run is complete at step {state.step} of {total_steps}")

@@ -247,3 +247,22 @@ def test_export_model_recomputes_the_floor_from_sigma(tmp_path):
     assert (tmp_path / "ship" / "small_loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in dst.parent.iterdir()) == ["small.pt", "small_history.json",
                                                             "small_loss_curve.png"]  # no temporary files
+
+
+def test_a_training_budget_adds_the_budget_it_started_from():
+    from kipode.checkpoint import training_budget
+
+    first = training_budget(steps=100, batch_size=32, images=50, seconds=60.0, precision="bf16")
+    assert first["run"] == first["total"] == {"steps": 100, "crops_seen": 3200, "images": 50, "seconds": 60.0,
+                                              "precision": "bf16"}
+    second = training_budget(steps=10, batch_size=8, images=None, seconds=5.0, precision="fp32",
+                             init={"budget": first}, init_path="/tmp/run/stage1/model.pt")
+    assert second["init"] == "model.pt"  # the file's name, never the machine's folder
+    assert second["total"] == {"steps": 110, "crops_seen": 3280, "images": None, "seconds": 65.0,
+                               "precision": "mixed"}
+    unknown = training_budget(steps=10, batch_size=8, images=4, seconds=5.0, precision="fp32",
+                              init={"step": 3}, init_path="default.pt")
+    assert unknown["total"] is None and unknown["init_budget_known"] is False
+    grown = training_budget(steps=10, batch_size=8, images=80, seconds=5.0, precision="bf16",
+                            init={"budget": first}, init_path="stage1.pt", same_images=True)
+    assert grown["total"]["images"] == 80  # the stages read one folder that grew: not 50 + 80

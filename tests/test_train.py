@@ -176,6 +176,9 @@ def test_records_and_exported_model(tmp_path):
     assert meta["step"] == 4 and meta["final"] is True and meta["crop_size"] == R_CROP
     assert [o["name"] for o in meta["objects"]] == ["one", "two"]
     assert meta["args"]["lr"] == cfg.lr
+    budget = meta["budget"]  # the ledger's fields: a run from scratch is its own total
+    assert budget["run"]["steps"] == 4 and budget["run"]["crops_seen"] == 4 * cfg.batch_size
+    assert budget["init"] is None and budget["total"] == budget["run"] and budget["run"]["seconds"] > 0
     assert load_checkpoint(out / "model.pt")["training"] is None  # the lean file holds no optimizer
     hist = json.loads((out / "history.json").read_text())
     assert [r["step"] for r in hist["train"]] == [1, 2, 3, 4]
