@@ -60,6 +60,7 @@ __all__ = [
     "EvaluationResult",
     "result_fields",
     "paired_mean_ll",
+    "paired_from_json",
 ]
 
 DEFAULT_LEVELS = (0.5, 0.9, 0.95)
@@ -544,6 +545,26 @@ def paired_mean_ll(results: Mapping[str, EvaluationResult], *, draws: int = DRAW
                                    draws=draws, seed=seed)
             out[f"{a} - {b}"] = {"mean": float(iv.estimate), "ci": iv.to_json()}
     return out
+
+
+def paired_from_json(a: Mapping, b: Mapping, *, draws: int = DRAWS, seed: int = 0) -> dict:
+    """The paired meanLL difference ``A - B`` of two ``evaluate --json ... --crops`` results on the
+    same crops (two methods, say), overall and per object: ``{"mean", "ci", "objects": {name:
+    {"mean", "ci"}}}``.
+
+    Raises:
+        ValueError: a result lacks its ``"crops"`` (run ``evaluate`` with ``--crops``), or the two
+            hold other objects or other numbers of crops.
+    """
+    for name, js in (("a", a), ("b", b)):
+        if "crops" not in js:
+            raise ValueError(f"{name}: the JSON has no 'crops'; write it with `evaluate --json OUT --crops`")
+    per_a = {o: v["log_likelihood"] for o, v in a["crops"].items()}
+    per_b = {o: v["log_likelihood"] for o, v in b["crops"].items()}
+    overall = paired_difference(per_a, per_b, draws=draws, seed=seed)
+    objects = {o: paired_difference({o: per_a[o]}, {o: per_b[o]}, draws=draws, seed=seed) for o in per_a}
+    return {"mean": overall.estimate, "ci": overall.to_json(),
+            "objects": {o: {"mean": iv.estimate, "ci": iv.to_json()} for o, iv in objects.items()}}
 
 
 def _has_symmetry(S: torch.Tensor | None) -> bool:

@@ -98,3 +98,14 @@ def test_unpairable_crops_and_bad_levels_are_refused():
         grouped_mean_interval({"a": [1.0]}, level=95)
     with pytest.raises(ValueError, match="sizes"):
         bootstrap_interval({"a": 0}, lambda idx: 0.0)
+
+
+def test_paired_from_json_reads_two_evaluations_on_the_same_crops():
+    from kipode.metrics import paired_from_json
+
+    a = {"crops": {"box": {"log_likelihood": [1.0, 2.0, 3.0]}, "mug": {"log_likelihood": [0.0, 0.0]}}}
+    b = {"crops": {"box": {"log_likelihood": [0.0, 1.0, 2.0]}, "mug": {"log_likelihood": [0.0, 0.0]}}}
+    d = paired_from_json(a, b)
+    assert d["mean"] == 0.5 and d["objects"]["box"] == {"mean": 1.0, "ci": [1.0, 1.0]}
+    with pytest.raises(ValueError, match="--crops"):
+        paired_from_json({"mean_ll": 1.0}, b)

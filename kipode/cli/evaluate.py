@@ -274,7 +274,8 @@ def run(args: argparse.Namespace) -> int:
           f"({1000 * secs / len(cases):.0f} ms per image, {len(comparison.names)} approximation(s)"
           f"{' and the calibration fit' if n_cal else ''})")
     if args.json:
-        full = comparison.to_json(crops=args.crops)
+        # per approximation only when there are several (the top level holds the first one's)
+        full = comparison.to_json(crops=args.crops and len(comparison.names) > 1)
         js = result.to_json(crops=args.crops)
         js["approximations"] = full["approximations"]
         if len(comparison.names) > 1:
