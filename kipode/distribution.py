@@ -45,6 +45,7 @@ __all__ = [
     "RotationDistribution",
     "rotation_distribution",
     "refined_rotation_distribution",
+    "refine_by_score",
     "kl_divergence",
 ]
 
@@ -409,25 +410,48 @@ def refined_rotation_distribution(log_heatmaps, keypoints, K, t_est, recursion: 
     kw = dict(translation_steps=translation_steps, translation_extent=translation_extent, approx=approx,
               interpolation=interpolation, context=context, chunk_size=chunk_size, compile=compile)
 
-    cells = torch.arange(grid_size(lo), device=h.device)
-    ll = grid_log_likelihood(h, keypoints, healpix_grid(lo, dtype=h.dtype, device=h.device), t_est, K, **kw)
+    return refine_by_score(lambda R: grid_log_likelihood(h, keypoints, R, t_est, K, **kw), recursion=hi,
+                           coarse_recursion=lo, keep=keep, dtype=h.dtype, device=h.device)
+
+
+def refine_by_score(score, *, recursion: int, coarse_recursion: int, keep: int, dtype: torch.dtype,
+                    device: torch.device | str = "cpu") -> RotationDistribution:
+    """Coarse-to-fine for any unnormalised log density over rotations (one view's, several views').
+
+    ``coarse_recursion`` is scored densely; at each level the ``keep`` cells of most mass among those
+    just scored are split into their 8 children at the next level, down to ``recursion``; the other
+    cells stay leaves of their level. Masses (density times each cell's own volume) are normalised
+    over the partition (:func:`refined_rotation_distribution` explains the result).
+
+    Args:
+        score: ``score(R)`` -> ``(m,)`` log densities up to a constant for rotations ``R`` ``(m, 3, 3)``.
+        recursion, coarse_recursion: the finest and the densely scored levels (``coarse <= recursion``).
+        keep: cells refined per level.
+        dtype, device: of the rotations given to ``score`` and of the result.
+
+    Returns:
+        A :class:`RotationDistribution` with ``recursion=None`` and ``levels``, ``cells`` set.
+    """
+    hi, lo = check_recursion(recursion), check_recursion(coarse_recursion, "coarse_recursion")
+    cells = torch.arange(grid_size(lo), device=device)
+    ll = score(healpix_grid(lo, dtype=dtype, device=device))
     leaf_levels, leaf_cells, leaf_ll = [], [], []
     for s in range(lo, hi):
         k = min(int(keep), len(cells))
         top = torch.topk(ll, k).indices  # same level: most mass = highest density
-        refined = torch.zeros(len(cells), dtype=torch.bool, device=h.device)
+        refined = torch.zeros(len(cells), dtype=torch.bool, device=device)
         refined[top] = True
-        leaf_levels.append(torch.full((int((~refined).sum()),), s, device=h.device))
+        leaf_levels.append(torch.full((int((~refined).sum()),), s, device=device))
         leaf_cells.append(cells[~refined])
         leaf_ll.append(ll[~refined])
         # the children 8i .. 8i+7 of the kept cells, at level s + 1
-        cells = (8 * cells[top][:, None] + torch.arange(8, device=h.device)).reshape(-1)
-        ll = grid_log_likelihood(h, keypoints, grid_rotations(s + 1, cells, dtype=h.dtype), t_est, K, **kw)
-    leaf_levels.append(torch.full((len(cells),), hi, device=h.device))
+        cells = (8 * cells[top][:, None] + torch.arange(8, device=device)).reshape(-1)
+        ll = score(grid_rotations(s + 1, cells, dtype=dtype).to(device))
+    leaf_levels.append(torch.full((len(cells),), hi, device=device))
     leaf_cells.append(cells)
     leaf_ll.append(ll)
     return RotationDistribution._from_cells(torch.cat(leaf_levels), torch.cat(leaf_cells), torch.cat(leaf_ll),
-                                            h.dtype)
+                                            dtype)
 
 
 def kl_divergence(p: RotationDistribution, q: RotationDistribution) -> float:

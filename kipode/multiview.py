@@ -51,7 +51,6 @@ symmetric is predicted to resolve the symmetry; pass heatmaps that know better t
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -61,7 +60,7 @@ from kipode._checks import as_tensor, check_finite, check_shape, flatten_batch_d
 from kipode.approximations import Approximation, CropContext, parse_approximation
 from kipode.camera import check_intrinsics, project, transform_points
 from kipode.data.crops import check_sigma, gaussian_log_heatmaps
-from kipode.distribution import LOG_UNIFORM, RotationDistribution
+from kipode.distribution import RotationDistribution, refine_by_score
 from kipode.likelihood import (
     COUPLED,
     check_log_heatmaps,
@@ -69,7 +68,7 @@ from kipode.likelihood import (
     pose_log_likelihood,
     translation_grid,
 )
-from kipode.so3 import check_recursion, grid_rotations, grid_size, healpix_grid, project_to_so3
+from kipode.so3 import check_recursion, grid_size, healpix_grid, project_to_so3
 
 __all__ = [
     "View",
@@ -490,31 +489,7 @@ def refined_fused_rotation_distribution(views, keypoints, world_t_prior, recursi
         return _rotation_marginal(views, kp, rotations, world_t_prior, translation_steps, translation_extent,
                                   approx, interpolation, chunk_size, compile)
 
-    cells = torch.arange(grid_size(lo), device=device)
-    ll = score(healpix_grid(lo, dtype=dtype, device=device))
-    levels, leaves, values = [], [], []
-    for s in range(lo, hi):
-        top = torch.topk(ll, min(int(keep), len(cells))).indices  # same level: most mass = highest density
-        refined = torch.zeros(len(cells), dtype=torch.bool, device=device)
-        refined[top] = True
-        levels.append(torch.full((int((~refined).sum()),), s, device=device))
-        leaves.append(cells[~refined])
-        values.append(ll[~refined])
-        cells = (8 * cells[top][:, None] + torch.arange(8, device=device)).reshape(-1)  # children at s + 1
-        ll = score(grid_rotations(s + 1, cells, dtype=dtype).to(device))
-    levels.append(torch.full((len(cells),), hi, device=device))
-    leaves.append(cells)
-    values.append(ll)
-    levels, leaves, values = torch.cat(levels), torch.cat(leaves), torch.cat(values)
-    # each cell's log volume, log(pi^2 / (72 * 8**level))
-    log_volume = -LOG_UNIFORM - math.log(72.0) - levels.to(torch.float64) * math.log(8.0)
-    log_mass = torch.log_softmax(values.to(torch.float64) + log_volume, 0)
-    grid = torch.empty(len(leaves), 3, 3, dtype=dtype, device=device)
-    for s in torch.unique(levels).tolist():
-        sel = levels == s
-        grid[sel] = grid_rotations(int(s), leaves[sel], dtype=dtype).to(device)
-    return RotationDistribution(grid, (log_mass - log_volume).to(dtype), log_mass.exp().to(dtype), None,
-                                levels, leaves)
+    return refine_by_score(score, recursion=hi, coarse_recursion=lo, keep=keep, dtype=dtype, device=device)
 
 
 def fused_translation_marginal(views, keypoints, world_t_prior, recursion: int = 3,
