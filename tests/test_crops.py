@@ -410,3 +410,19 @@ def test_a_ground_truth_crop_is_centred_and_unscaled():
     ds = CropDataset([rec, rec], {1: torch.tensor([[0.02, 0.0, 0.0], [-0.02, 0.01, 0.0]])}, crop_size=32,
                      position_noise=0.0, scale_jitter=0.0, shift=False, seed=3)
     assert torch.equal(ds[0]["K"], ds[1]["K"])  # nothing drawn: the same crop each time
+
+
+def test_instances_with_keypoints_behind_the_camera_are_left_out_of_a_training_set():
+    """A render can push an object against the lens; such an instance cannot be cropped, so the
+    training set leaves it out and counts it (kipode.data.training_set.keypoints_in_front)."""
+    from kipode.data.training_set import keypoints_in_front
+
+    kp = {1: torch.tensor([[0.0, 0.0, 0.05], [0.0, 0.0, -0.05]], dtype=torch.float64)}
+    eye = np.eye(3)
+    far = SimpleNamespace(obj_id=1, R=eye, t=np.array([0.0, 0.0, 0.5]))
+    touching = SimpleNamespace(obj_id=1, R=eye, t=np.array([0.0, 0.0, 0.03]))  # one keypoint at z = -0.02
+    other = SimpleNamespace(obj_id=2, R=eye, t=np.array([0.0, 0.0, -1.0]))  # not the run's: the caller's
+    kept, dropped = keypoints_in_front([far, touching, other], kp)
+    assert kept == [far, other] and dropped == 1
+    with pytest.raises(ValueError, match="behind the camera"):
+        crop_record(np.zeros((48, 64, 3), np.uint8), np.diag([50.0, 50.0, 1.0]), eye, touching.t, kp[1])

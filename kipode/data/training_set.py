@@ -36,7 +36,7 @@ from kipode.data.synthetic import default_render_workers, write_dataset
 from kipode.keypoints import object_keypoints
 from kipode.objects import OBJECT_NAMES, make_object
 
-__all__ = ["make_datasets", "TRAIN_SEED_OFFSET", "VAL_SEED_OFFSET"]
+__all__ = ["make_datasets", "keypoints_in_front", "TRAIN_SEED_OFFSET", "VAL_SEED_OFFSET"]
 
 #: Added to the run's seed for the synthetic training images.
 TRAIN_SEED_OFFSET = 10_000
@@ -72,6 +72,32 @@ def _cached(records, max_bytes: float) -> list:
     cache: dict = {}
     budget = [float(max_bytes)]  # shared by all the records of one dataset
     return [_CachedRecord(r, cache, budget) for r in records]
+
+
+def keypoints_in_front(records, keypoints: dict) -> tuple[list, int]:
+    """The records whose every keypoint lies in front of the camera (depth > 0), and how many were not.
+
+    A rendered scene can push an object against the lens, so that part of it lies behind the camera:
+    the crop protocol (:func:`kipode.data.crops.crop_record`) cannot project it and refuses it.
+
+    Args:
+        records: records with ``R`` ``(3, 3)``, ``t`` ``(3,)`` metres and ``obj_id``.
+        keypoints: ``{obj_id: (N, 3)}`` metres, object frame.
+
+    Returns:
+        ``(kept, n_dropped)``, the kept records in their order.
+    """
+    kp = {int(i): np.asarray(v, dtype=np.float64) for i, v in keypoints.items()}
+    kept = []
+    for r in records:
+        pts = kp.get(int(r.obj_id))
+        if pts is None:  # not one of the run's objects: left to the caller's filter
+            kept.append(r)
+            continue
+        depth = pts @ np.asarray(r.R, dtype=np.float64)[2] + float(np.asarray(r.t, dtype=np.float64)[2])
+        if (depth > 0).all():
+            kept.append(r)
+    return kept, len(records) - len(kept)
 
 
 def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
@@ -141,6 +167,11 @@ def make_datasets(config: TrainConfig, log: Callable[[str], None] = print):
     else:
         objs = [o for o in objs if o.obj_id in obj_ids]
     keypoints = object_keypoints(objs, n=config.n_keypoints, seed=0)
+    train_records, dropped = keypoints_in_front(train_records, keypoints)
+    val_records, dropped_val = keypoints_in_front(val_records, keypoints)
+    if dropped or dropped_val:
+        log(f"{dropped} training and {dropped_val} validation instances left out: some of their keypoints "
+            "lie behind the camera (an object pushed against the lens), where no crop can be cut")
     train_set = CropDataset(_cached(train_records, config.cache_gb * 1e9), keypoints,
                             crop_size=config.crop_size, augment=config.augment, seed=config.seed,
                             cutout=config.cutout,
