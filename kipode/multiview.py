@@ -381,7 +381,7 @@ def fused_log_likelihood(views, keypoints, world_R_obj, world_t_obj, approx: App
         cam_R = cam_R_world @ Rf  # (B, 3, 3)
         cam_t = tf @ cam_R_world.T + cam_t_world  # (T, 3)
         total = total + _view_table(view, k, kp, cam_R, cam_t, approx, interpolation).to(dtype)
-    return total.reshape(*batch_R, *batch_t)
+    return total.reshape((*batch_R, *batch_t))  # a tuple: both batches may be empty
 
 
 def _rotation_marginal(views, kp, rotations, world_t_prior, translation_steps, translation_extent, approx,

@@ -31,7 +31,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("kipode.viz_history",),
     ("kipode.data.augment", "kipode.data.crops", "kipode.data.photos", "kipode.data.scenes",
      "kipode.data.synthetic", "kipode.data.render_config", "kipode.data.bop", "kipode.data.testset",
-     "kipode.data.loading",
+     "kipode.data.loading", "kipode.data.multiview_data",
      "kipode.config", "kipode.data.training_set", "kipode.data", "kipode.model"),
     ("kipode.baselines",),
     ("kipode.checkpoint",),
@@ -40,6 +40,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("kipode.multiview",),
     ("kipode.cases",),
     ("kipode.evaluate",),
+    # the same instances scored with 1 .. K views fused (multiview's fusion over evaluate's protocol)
+    ("kipode.multiview_eval",),
     ("kipode.methods",),
     ("kipode.calibration",),
     ("kipode.compare",),

@@ -6,6 +6,11 @@ are the command's single-approximation fields. ``calibrated`` fits tau on valida
 next ``--calibration-images`` instances of each object in the same split, after the test ones.
 ``--oracle-pose-noise DEG`` draws the pose-uncertain oracle's heatmaps (:mod:`kipode.oracle`; true
 position known), whose exact rotation distribution is then the reference (KL to it).
+``--views K`` (K > 1) scores the same object instances of a multi-view set with 1, 2, ..., K views
+fused (:mod:`kipode.multiview_eval`): a synthetic one made from ``--seed``
+(:func:`kipode.data.multiview_data.synthetic_multiview_test_set`) or a BOP dataset whose cameras
+``scene_camera.json`` holds (``--cameras dataset``) or its static objects' ground truth gives
+(``--cameras objects``, LM-O); the JSON adds ``"views"`` and ``"by_views"``.
 """
 
 from __future__ import annotations
@@ -22,10 +27,13 @@ from kipode.checkpoint import check_objects_match, keypoints_from_meta
 from kipode.compare import CALIBRATED, ApproximationComparison, compare_approximations, named_approximations
 from kipode.data.bop import BopDataset, dataset_objects
 from kipode.data.crops import CropDataset
+from kipode.data.multiview_data import CAMERA_SOURCES, scene_cameras, synthetic_multiview_test_set
 from kipode.data.testset import synthetic_test_set
 from kipode.evaluate import make_cases
 from kipode.keypoints import object_keypoints
 from kipode.methods import load_method
+from kipode.metrics import paired_mean_ll
+from kipode.multiview_eval import evaluate_views, make_view_groups
 from kipode.oracle import MAX_POSE_NOISE_DEG, pose_uncertain_oracle, symmetry_mixtures
 from kipode.seeds import seed_role, seed_served
 from kipode.so3 import check_recursion
@@ -84,6 +92,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--json", default=None, metavar="OUT", help="write the results as JSON here")
     parser.add_argument("--crops", action="store_true",
                         help="with --json: also write every crop's log-likelihood, credible mass and spread")
+    parser.add_argument("--views", type=int, default=1, metavar="K",
+                        help="fuse up to K views of each object instance of a multi-view set and score the "
+                             "same instances with 1, 2, ..., K views (JSON: 'views', 'by_views'); with "
+                             "--dataset synthetic a multi-view test set of --images-per-object instances per "
+                             "object seen by K cameras (default: %(default)s, the single-view protocol)")
+    parser.add_argument("--cameras", choices=CAMERA_SOURCES, default=None,
+                        help="with --views K > 1: where the cameras' poses come from: 'dataset' "
+                             "(scene_camera.json's cam_R_w2c / cam_t_w2c) or 'objects' (a static scene's "
+                             "ground truth, the consensus of its objects: LM-O) (default: dataset)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     return parser
 
@@ -157,6 +174,96 @@ def _run_own_density(args: argparse.Namespace, method, dataset, objects, root: P
     return 0
 
 
+def _run_views(args: argparse.Namespace) -> int:
+    """``--views K`` (K > 1): the same instances scored with 1 .. K views fused
+    (:mod:`kipode.multiview_eval`)."""
+    K = int(args.views)
+    named = named_approximations(args.approx)
+    if CALIBRATED in named.values():
+        raise ValueError("--approx calibrated: not with --views > 1; fit tau with --views 1 (its JSON's "
+                         "calibration.tau_mean_ll) and give it as a number, --approx TAU")
+    if args.calibration_images is not None:
+        raise ValueError("--calibration-images: only with --approx calibrated and --views 1")
+    if args.oracle_pose_noise is not None:
+        raise ValueError("--oracle-pose-noise: not with --views > 1 (its laws are drawn per crop, not "
+                         "one per object in the world)")
+    progress = not args.no_progress
+    ctx = distributed.setup("cpu")
+    if ctx.world > 1:
+        raise ValueError("--views: the multi-view evaluation runs in one process; run it without torchrun")
+    cameras = args.cameras or "dataset"
+    t0 = time.perf_counter()
+    if args.dataset == "synthetic":
+        _seed_role(args)
+        if cameras != "dataset":
+            raise ValueError("--cameras objects: for a BOP --dataset; the synthetic multi-view set records "
+                             "its cameras (--cameras dataset)")
+        root = synthetic_multiview_test_set(args.seed, args.images_per_object, K, progress=progress)
+    else:
+        root = Path(args.dataset)
+        if not root.is_dir():
+            raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
+    dataset = BopDataset(root, split=args.split)
+    if not len(dataset):
+        raise ValueError(f"--dataset: {root} ({args.split}) has no usable records")
+    objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
+    names = {o.obj_id: o.name for o in objects}
+    if args.oracle is not None:
+        model = None
+        keypoints = object_keypoints(objects)
+        crop_size = 64
+        kind = "symmetric oracle" if args.oracle_symmetric else "oracle"
+        source = f"{kind} heatmaps (sigma {args.oracle:g} px)"
+    else:
+        method = load_method(args.checkpoint)
+        if not method.uses_approximations:
+            raise ValueError(f"--views: {args.checkpoint} is a {method.name} network, whose density is its "
+                             "own; views are fused through Ki-Pode's keypoint likelihoods (a Ki-Pode model "
+                             "or --oracle)")
+        model, meta = method.network, method.meta
+        check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
+        keypoints = keypoints_from_meta(meta)
+        crop_size = int(meta.get("crop_size", 64))
+        source = f"model {args.checkpoint or 'shipped default'}"
+    try:
+        cams = scene_cameras(dataset, cameras)
+    except ValueError as err:
+        raise ValueError(f"--cameras {cameras}: {err}") from err
+    t_data = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    groups = make_view_groups(dataset, keypoints, views=K, cameras=cams, model=model,
+                              oracle_sigma=args.oracle if args.oracle is not None else 1.0,
+                              oracle_symmetries=symmetry_mixtures(objects) if args.oracle_symmetric else None,
+                              names=names, symmetries={o.obj_id: o.symmetries() for o in objects},
+                              crop_size=crop_size, seed=args.seed, groups_per_object=args.images_per_object,
+                              progress=progress)
+    t_heat = time.perf_counter() - t1
+    evaluations = {name: evaluate_views(groups, K, recursion=args.recursion, approx=spec, seed=args.seed,
+                                        translation_steps=args.translation_steps, progress=progress)
+                   for name, spec in named.items()}
+    first = evaluations[next(iter(named))]
+    print(f"kipode evaluate: {source} on {root} ({args.split}), seed {args.seed}, 1 .. {K} views fused "
+          f"({cameras} cameras)")
+    print(first.results[K].table())
+    for name, ev in evaluations.items():
+        print(f"\n{name}: " + ev.table())
+    secs = sum(ev.seconds for ev in evaluations.values())
+    print(f"time: data {t_data:.1f} s, crops + heatmaps {t_heat:.1f} s, distributions {secs:.1f} s "
+          f"({len(groups)} instances x {K} view counts, {len(named)} approximation(s))")
+    if args.json:
+        js = first.results[K].to_json(crops=args.crops)
+        js.update(first.to_json(crops=args.crops))
+        js["approximations"] = {name: {**ev.results[K].to_json(), **ev.to_json()}
+                                for name, ev in evaluations.items()}
+        if len(evaluations) > 1:
+            js["paired"] = paired_mean_ll({name: ev.results[K] for name, ev in evaluations.items()})
+        js["cameras"] = cameras
+        js["seconds"] = {"data": t_data, "crops_and_heatmaps": t_heat, "distributions": secs}
+        js["processes"] = 1
+        _write_json(js, args.json, args)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``python -m kipode evaluate`` from parsed arguments; returns the exit status."""
     progress = not args.no_progress
@@ -179,6 +286,12 @@ def run(args: argparse.Namespace) -> int:
     if args.oracle is not None and not args.oracle > 0:
         raise ValueError(f"--oracle: the Gaussians' width must be a positive number of pixels, "
                          f"got {args.oracle}")
+    if isinstance(args.views, bool) or not isinstance(args.views, int) or args.views < 1:
+        raise ValueError(f"--views: must be a positive int (1: the single-view protocol), got {args.views!r}")
+    if args.views > 1:
+        return _run_views(args)
+    if args.cameras is not None:
+        raise ValueError("--cameras: only with --views K > 1 (the cameras of a multi-view set)")
     n_cal = 0
     if CALIBRATED in approximations:
         n_cal = args.images_per_object if args.calibration_images is None else args.calibration_images

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kipode.data.bop_io import parse_camera, parse_pose, read_image, read_json
+from kipode.data.bop_io import parse_camera, parse_camera_pose, parse_pose, read_image, read_json
 from kipode.objects import OBJECT_NAMES, ObjectModel, load_bop_objects, load_mesh, make_object
 
 __all__ = ["BopRecord", "BopDataset", "dataset_objects", "find_models_dir", "lmo_root", "LMO_DOWNLOAD"]
@@ -59,6 +59,10 @@ class BopRecord:
         px_count_visib: number of visible pixels.
         rgb_path: the image file; ``rgb`` loads it, ``(H, W, 3)`` uint8 RGB.
         depth_scale: mm per depth unit, or None.
+        cam_R_w2c, cam_t_w2c: the camera's pose in the world, ``(3, 3)`` float64 and ``(3,)`` float64
+            metres (``x_cam = cam_R_w2c @ x_world + cam_t_w2c``), where ``scene_camera.json`` holds
+            BOP's ``cam_R_w2c`` / ``cam_t_w2c`` (kipode's multi-view sets,
+            :mod:`kipode.data.multiview_data`); else None.
     """
 
     scene_id: int
@@ -74,6 +78,8 @@ class BopRecord:
     px_count_visib: int
     rgb_path: Path
     depth_scale: float | None = None
+    cam_R_w2c: np.ndarray | None = None
+    cam_t_w2c: np.ndarray | None = None
 
     @property
     def rgb(self) -> np.ndarray:
@@ -245,6 +251,7 @@ class BopDataset:
             if key not in info_all:
                 raise ValueError(f"{scene / 'scene_gt_info.json'}: no entry for image {im_id}")
             K, depth_scale = parse_camera(cam_all[key], f"{scene / 'scene_camera.json'} image {im_id}")
+            world = parse_camera_pose(cam_all[key], f"{scene / 'scene_camera.json'} image {im_id}")
             gts, infos = gt_all[key], info_all[key]
             if not isinstance(gts, list) or not isinstance(infos, list) or len(gts) != len(infos):
                 n_gt = len(gts) if isinstance(gts, list) else "?"
@@ -277,7 +284,9 @@ class BopDataset:
                     scene_id=scene_id, im_id=im_id, gt_idx=gt_idx, obj_id=obj_id, K=K.copy(), R=R, t=t,
                     bbox_obj=np.asarray(bbox_obj, dtype=np.int64).reshape(4),
                     bbox_visib=np.asarray(info["bbox_visib"], dtype=np.int64).reshape(4),
-                    visib_fract=visib, px_count_visib=n_visib, rgb_path=rgb_path, depth_scale=depth_scale))
+                    visib_fract=visib, px_count_visib=n_visib, rgb_path=rgb_path, depth_scale=depth_scale,
+                    cam_R_w2c=None if world is None else world[0].copy(),
+                    cam_t_w2c=None if world is None else world[1].copy()))
         return out
 
     @staticmethod

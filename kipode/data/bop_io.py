@@ -22,9 +22,8 @@ import trimesh
 
 from kipode._io import atomic_path, atomic_write_bytes, atomic_write_text
 
-__all__ = ["ROTATION_TOLERANCE", "read_json", "write_json_atomic", "parse_pose", "parse_camera", "write_ply",
-           "read_image",
-           "write_image"]
+__all__ = ["ROTATION_TOLERANCE", "read_json", "write_json_atomic", "parse_pose", "parse_camera",
+           "parse_camera_pose", "write_ply", "read_image", "write_image"]
 
 
 def read_json(path) -> dict | list:
@@ -62,7 +61,7 @@ def _numbers(value, n: int, where: str, key: str) -> np.ndarray:
 ROTATION_TOLERANCE = 0.05
 
 
-def _nearest_rotation(R: np.ndarray, where: str) -> np.ndarray:
+def _nearest_rotation(R: np.ndarray, where: str, key: str = "cam_R_m2c") -> np.ndarray:
     """The rotation nearest to an annotated ``R`` (3, 3) (SVD), after checking it is one up to rounding.
 
     Raises ValueError naming ``where`` when ``|R R^T - I|`` exceeds :data:`ROTATION_TOLERANCE` or
@@ -73,7 +72,7 @@ def _nearest_rotation(R: np.ndarray, where: str) -> np.ndarray:
     err = float(np.abs(R @ R.T - np.eye(3)).max())
     det = float(np.linalg.det(R))
     if err > ROTATION_TOLERANCE or det <= 0:
-        raise ValueError(f"{where}: 'cam_R_m2c' is not a rotation matrix (max |R R^T - I| = {err:.3g}, "
+        raise ValueError(f"{where}: {key!r} is not a rotation matrix (max |R R^T - I| = {err:.3g}, "
                          f"allowed {ROTATION_TOLERANCE}; det = {det:.3g}, must be > 0)")
     return project_to_so3(R).numpy()
 
@@ -114,6 +113,34 @@ def parse_camera(entry: dict, where: str) -> tuple[np.ndarray, float | None]:
         raise ValueError(f"{where}: 'cam_K' is not a pinhole matrix (last row (0, 0, 1), fx, fy > 0)")
     scale = entry.get("depth_scale")
     return K, (float(scale) if scale is not None else None)
+
+
+def parse_camera_pose(entry: dict, where: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The camera's pose in the world from one ``scene_camera.json`` entry, or ``None`` when it has none.
+
+    BOP's keys: ``cam_R_w2c`` (9 floats, row-major) and ``cam_t_w2c`` (3 floats, mm), the map
+    ``x_cam = cam_R_w2c @ x_world + cam_t_w2c``. Both or neither must be present; the rotation is
+    returned as the nearest rotation (rounded files), as :func:`parse_pose` does.
+
+    Returns:
+        ``(cam_R_world (3, 3), cam_t_world (3,) metres)`` float64, or ``None``.
+
+    Raises:
+        ValueError: naming ``where`` and the key: one key without the other, not 9 / 3 finite
+            numbers, or a matrix that is no rotation up to rounding.
+    """
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where}: expected a dict with 'cam_K', got {type(entry).__name__}")
+    has = [k in entry for k in ("cam_R_w2c", "cam_t_w2c")]
+    if not any(has):
+        return None
+    if not all(has):
+        missing = "cam_t_w2c" if has[0] else "cam_R_w2c"
+        raise ValueError(f"{where}: has {'cam_R_w2c' if has[0] else 'cam_t_w2c'} but no {missing!r}; a "
+                         "camera pose needs both (rotation row-major, translation in mm)")
+    R = _numbers(entry["cam_R_w2c"], 9, where, "cam_R_w2c").reshape(3, 3)
+    t_mm = _numbers(entry["cam_t_w2c"], 3, where, "cam_t_w2c")
+    return _nearest_rotation(R, where, "cam_R_w2c"), t_mm / 1000.0
 
 
 def read_image(path, *, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:

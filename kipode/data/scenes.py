@@ -33,7 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TableCapture", "look_at", "upright_rotation", "sample_table_scene"]
+__all__ = ["TableCapture", "look_at", "upright_rotation", "sample_table_scene", "sample_table_world",
+           "table_cameras"]
 
 
 @dataclass(frozen=True)
@@ -188,3 +189,83 @@ def sample_table_scene(rng: np.random.Generator, meshes: list, distractors: list
         all_placed.append((xy, rad))
         others.append(to_camera(upright_rotation(rng, 90.0 * rng.random()), xy, v))
     return objects, others
+
+
+def sample_table_world(rng: np.random.Generator, meshes: list, distractors: list, capture: TableCapture):
+    """Poses of a static table-top scene in the *world* frame (the table is ``z = 0``), for many cameras.
+
+    The objects stand upright in a cluster of ``capture.cluster_radius`` and the distractors around
+    it, as in :func:`sample_table_scene`; no object is moved in front of another, since "in front"
+    depends on a camera (several cameras see the objects occlude each other from their own sides).
+    Cameras come from :func:`table_cameras`.
+
+    Args:
+        rng: the generator every draw comes from.
+        meshes: the annotated objects' meshes (``trimesh.Trimesh``, metres, model ``z`` up).
+        distractors: meshes to stand around the cluster, not annotated.
+        capture: the ranges of the scene (``tilt_deg``, ``cluster_radius``).
+
+    Returns:
+        ``(objects, others)``: lists of ``(world_R_obj (3, 3), world_t_obj (3,) metres)``, one per
+        mesh of ``meshes`` and of ``distractors``, in order.
+    """
+    verts = [np.asarray(m.vertices) for m in meshes]
+    objects, placed = [], []
+    for v in verts:
+        rad = _footprint(v)
+        R = upright_rotation(rng, capture.tilt_deg)
+        xy = _place(rng, rad, placed, np.zeros(2), capture.cluster_radius)
+        placed.append((xy, rad))
+        objects.append((R, _stand(v, R, xy)))
+    others = []
+    for m in distractors:
+        v = np.asarray(m.vertices)
+        rad = _footprint(v)
+        xy = _place(rng, rad, placed, np.zeros(2), 2.5 * capture.cluster_radius)
+        placed.append((xy, rad))
+        R = upright_rotation(rng, 90.0 * rng.random())
+        others.append((R, _stand(v, R, xy)))
+    return objects, others
+
+
+def table_cameras(rng: np.random.Generator, views: int, capture: TableCapture, *,
+                  azimuth_jitter: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """``views`` cameras around one table-top scene, all looking at one point of its cluster.
+
+    The point is drawn within half the cluster radius, 5 cm above the table. Camera ``k`` sits at the
+    azimuth ``a_0 + 2 pi k / views`` (``a_0`` uniform) plus a uniform jitter of ``+- azimuth_jitter``
+    of the spacing, an elevation and a distance drawn from ``capture``'s ranges and a roll of
+    ``N(0, capture.roll_deg)`` degrees (:func:`look_at`), so consecutive cameras see the scene from
+    sides about ``360 / views`` degrees apart.
+
+    Args:
+        rng: the generator every draw comes from.
+        views: the number of cameras, ``>= 1``.
+        capture: the ranges of the cameras (``distance``, ``elevation_deg``, ``roll_deg``,
+            ``cluster_radius``).
+        azimuth_jitter: the azimuth's jitter, a fraction of ``2 pi / views`` in ``[0, 0.5]``.
+
+    Returns:
+        ``(cam_R_world (views, 3, 3), cam_t_world (views, 3))``: ``x_cam = cam_R_world @ x_world +
+        cam_t_world``, metres.
+    """
+    if isinstance(views, bool) or not isinstance(views, int | np.integer) or views < 1:
+        raise ValueError(f"views: must be a positive int, got {views!r}")
+    if not 0.0 <= azimuth_jitter <= 0.5:
+        raise ValueError(f"azimuth_jitter: must lie in [0, 0.5] (a fraction of the spacing), "
+                         f"got {azimuth_jitter!r}")
+    aim = _place(rng, 0.0, [], np.zeros(2), 0.5 * capture.cluster_radius)
+    target = np.array([aim[0], aim[1], 0.05])
+    a0 = rng.uniform(0, 2 * np.pi)
+    step = 2 * np.pi / views
+    Rs, ts = [], []
+    for k in range(int(views)):
+        azim = a0 + k * step + rng.uniform(-azimuth_jitter, azimuth_jitter) * step
+        elev = np.deg2rad(rng.uniform(*capture.elevation_deg))
+        dist = rng.uniform(*capture.distance)
+        eye = target + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim),
+                                        np.sin(elev)])
+        R, t = look_at(eye, target, np.deg2rad(rng.normal(0.0, capture.roll_deg)))
+        Rs.append(R)
+        ts.append(t)
+    return np.stack(Rs), np.stack(ts)

@@ -52,9 +52,9 @@ from kipode.data.scenes import TableCapture, sample_table_scene
 from kipode.objects import OBJECT_NAMES, ObjectModel, default_objects
 from kipode.rendering import random_light, render_scene
 
-__all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "random_background",
-           "clutter_background", "photo_clutter_background", "random_rotation", "bbox_of_mask", "DEPTH_SCALE",
-           "POOL_MIN_IMAGES", "LAYOUTS"]
+__all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "write_annotated_image",
+           "random_background", "clutter_background", "photo_clutter_background", "random_rotation",
+           "bbox_of_mask", "DEPTH_SCALE", "POOL_MIN_IMAGES", "LAYOUTS", "BACKGROUNDS"]
 
 # YCB-V's intrinsics (BOP's camera_uw.json), the default camera, 640 x 480.
 YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
@@ -354,19 +354,33 @@ class _ImageJob(NamedTuple):
     free_fraction: float = 0.0
 
 
-def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[int, list, list]:
-    """Render image ``g`` and write its rgb, masks (and depth) files into ``scene``.
+def write_annotated_image(scene: Path, im_id: int, objects, poses, out, K, *, image_format: str = "jpg",
+                          write_depth: bool = False) -> tuple[list, list]:
+    """Write one rendered image's files into a BOP scene folder; return its JSON entries.
+
+    Writes ``mask/`` and ``mask_visib/`` ``{im_id:06d}_{gt_idx:06d}.png`` per annotated object, the
+    depth (with ``write_depth``; :data:`DEPTH_SCALE` mm per unit) and, last, the rgb file: an image
+    counts as written once its rgb file and annotations exist.
+
+    Args:
+        scene: the scene folder (its ``rgb/``, ``mask/``, ``mask_visib/`` (and ``depth/``) exist).
+        im_id: the image's id in the scene.
+        objects: the ``ObjectModel`` list the poses index.
+        poses: ``[(j, cam_R_obj (3, 3), cam_t_obj (3,) metres)]``, the annotated objects in the order
+            of ``out``'s masks (``objects[j]`` is the object).
+        out: the :func:`kipode.rendering.render_scene` result (``rgb``, ``masks``, ``masks_visib``,
+            ``depth``).
+        K: ``(3, 3)`` intrinsics of the image.
+        image_format: ``"jpg"`` or ``"png"``.
+        write_depth: also write ``depth/{im_id:06d}.png``.
 
     Returns:
-        ``(im_id, scene_gt entries, scene_gt_info entries)`` for the scene's JSON files.
+        ``(scene_gt entries, scene_gt_info entries)`` (``cam_R_m2c`` row-major, ``cam_t_m2c`` mm).
     """
-    K = job.K
-    poses, out = _make_image(g, job.seed, job.objects, K, job.width, job.height, job.objects_per_image,
-                             job.occluders, job.size_px, job.distance, job.background, job.distractors,
-                             layout=job.layout, capture=job.capture, free_fraction=job.free_fraction)
+    scene = Path(scene)
     gt, gt_info = [], []
     for gt_idx, (j, R, t) in enumerate(poses):
-        o = job.objects[j]
+        o = objects[j]
         full, visib = out.masks[gt_idx], out.masks_visib[gt_idx]
         n_all, n_visib = int(full.sum()), int(visib.sum())
         gt.append({"cam_R_m2c": [float(x) for x in R.reshape(-1)],
@@ -378,11 +392,25 @@ def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[i
         name = f"{im_id:06d}_{gt_idx:06d}.png"
         write_image(scene / "mask" / name, full.astype(np.uint8) * 255)
         write_image(scene / "mask_visib" / name, visib.astype(np.uint8) * 255)
-    if job.write_depth:
+    if write_depth:
         d_units = np.round(out.depth * 1000.0 / DEPTH_SCALE)
         write_image(scene / "depth" / f"{im_id:06d}.png", np.clip(d_units, 0, 65535).astype(np.uint16))
     # The rgb file goes last: an image counts as written once its rgb file and annotations exist.
-    write_image(scene / "rgb" / f"{im_id:06d}.{job.image_format}", out.rgb)
+    write_image(scene / "rgb" / f"{im_id:06d}.{image_format}", out.rgb)
+    return gt, gt_info
+
+
+def _write_one_image(job: _ImageJob, g: int, scene: Path, im_id: int) -> tuple[int, list, list]:
+    """Render image ``g`` and write its rgb, masks (and depth) files into ``scene``.
+
+    Returns:
+        ``(im_id, scene_gt entries, scene_gt_info entries)`` for the scene's JSON files.
+    """
+    poses, out = _make_image(g, job.seed, job.objects, job.K, job.width, job.height, job.objects_per_image,
+                             job.occluders, job.size_px, job.distance, job.background, job.distractors,
+                             layout=job.layout, capture=job.capture, free_fraction=job.free_fraction)
+    gt, gt_info = write_annotated_image(scene, im_id, job.objects, poses, out, job.K,
+                                        image_format=job.image_format, write_depth=job.write_depth)
     return im_id, gt, gt_info
 
 
