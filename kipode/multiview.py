@@ -143,7 +143,7 @@ class View:
             a ``cam_R_world`` that is not a rotation, a ``cam_t_world`` not ``(3,)`` and finite.
 
     Example:
-        >>> h = torch.full((2, 4, 4), -math.log(16.0))
+        >>> h = torch.full((2, 4, 4), -torch.log(torch.tensor(16.0)))
         >>> K = torch.tensor([[100.0, 0.0, 1.5], [0.0, 100.0, 1.5], [0.0, 0.0, 1.0]])
         >>> v = View(h, K, torch.eye(3), torch.zeros(3))
         >>> v.n_keypoints, v.r
@@ -241,7 +241,7 @@ def pose_in_camera(view: View, world_R_obj, world_t_obj) -> tuple[torch.Tensor, 
         ``cam_R_world @ world_t_obj + cam_t_world``, in the inputs' dtype.
 
     Example:
-        >>> h = torch.full((1, 2, 2), -math.log(4.0))
+        >>> h = torch.full((1, 2, 2), -torch.log(torch.tensor(4.0)))
         >>> K = torch.tensor([[10.0, 0.0, 0.5], [0.0, 10.0, 0.5], [0.0, 0.0, 1.0]])
         >>> v = View(h, K, torch.eye(3), torch.tensor([0.0, 0.0, 1.0]))
         >>> pose_in_camera(v, torch.eye(3), torch.tensor([0.1, 0.0, 0.0]))[1]
@@ -356,7 +356,7 @@ def fused_log_likelihood(views, keypoints, world_R_obj, world_t_obj, approx: App
             puts a keypoint at or behind a camera names the view (``views[k]``).
 
     Example:
-        >>> h = torch.full((2, 4, 4), -math.log(16.0))
+        >>> h = torch.full((2, 4, 4), -torch.log(torch.tensor(16.0)))
         >>> K = torch.tensor([[100.0, 0.0, 1.5], [0.0, 100.0, 1.5], [0.0, 0.0, 1.0]])
         >>> v = View(h, K, torch.eye(3), torch.zeros(3))
         >>> kp = torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
