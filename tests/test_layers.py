@@ -42,6 +42,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("kipode.evaluate",),
     # the same instances scored with 1 .. K views fused (multiview's fusion over evaluate's protocol)
     ("kipode.multiview_eval",),
+    # lesson 11's experiments on fused views (pairs of views, the next best view trial)
+    ("kipode.multiview_lab",),
     ("kipode.methods",),
     ("kipode.calibration",),
     ("kipode.compare",),
