@@ -455,6 +455,24 @@ def init_backbone_from_checkpoint(model: KeypointUNet, path: str | Path) -> dict
     return meta
 
 
+def _repo_relative(args):
+    """A run's arguments with the absolute paths inside this repository made relative to it (a
+    shipped model's metadata names ``data/models/default.pt``, not the folder of the machine that
+    trained it)."""
+    if not isinstance(args, Mapping):
+        return args
+    repo = Path(__file__).resolve().parents[1]
+    out = {}
+    for key, value in args.items():
+        if isinstance(value, str) and os.path.isabs(value):
+            try:
+                value = Path(value).resolve().relative_to(repo).as_posix()
+            except ValueError:
+                pass  # outside the repository: kept as the run recorded it
+        out[key] = value
+    return out
+
+
 def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Path:
     """Copy a trained ``model.pt`` to ``dst`` (optionally float16), with ``<stem>_loss_curve.png`` and
     ``<stem>_history.json`` beside it.
@@ -468,6 +486,8 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
         dst: the ``.pt`` file to write; its folder is created.
         half: store the weights as float16.
 
+    The run's arguments that are absolute paths inside the repository are written relative to it.
+
     Returns:
         ``dst``.
     """
@@ -475,6 +495,7 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
 
     dst = Path(dst)
     model, meta = load_model(src)
+    meta = dict(meta, args=_repo_relative(meta.get("args")))
     history = dict(meta.get("history", {}))
     if "sigma" in meta and history.get("entropy_floor") is not None:  # a heatmap loss's floor (Eq. 7)
         history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)

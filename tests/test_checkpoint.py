@@ -233,11 +233,17 @@ def test_export_model_recomputes_the_floor_from_sigma(tmp_path):
     continuous = 4 * math.log(2 * math.pi * math.e * 0.25**2)  # negative: no floor of a discrete target
     history = {"train": [{"step": 1, "loss": 30.0}, {"step": 2, "loss": 29.0}], "entropy_floor": continuous}
     meta, _ = _meta(model, sigma=0.25, history=history)
+    repo = Path(ck.__file__).resolve().parents[1]
+    meta["args"] = {"init_backbone": str(repo / "data" / "models" / "default.pt"), "out": "/elsewhere/run",
+                    "lr": 1}
     src = save_checkpoint(tmp_path / "model.pt", model, meta)
     dst = export_model(src, tmp_path / "ship" / "small.pt", half=True)
     assert dst == tmp_path / "ship" / "small.pt"
     shipped, shipped_meta = load_model(dst)
     assert shipped_meta["dtype"] == "float16"
+    # paths inside the repository are shipped relative to it; others as the run recorded them
+    assert shipped_meta["args"] == {"init_backbone": "data/models/default.pt", "out": "/elsewhere/run",
+                                    "lr": 1}
     for k, v in model.state_dict().items():
         assert torch.allclose(shipped.state_dict()[k].float(), v.float(), rtol=1e-3, atol=1e-3), k
     record = json.loads((tmp_path / "ship" / "small_history.json").read_text())
