@@ -32,7 +32,8 @@ MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_
                "ablation_targets.json",  # the target ablation of Sec. 3.2 (one-hot vs Gaussians), a few kB
                "ipdf.pt", "ipdf_history.json", "ipdf_loss_curve.png", "ipdf_train.log",  # the IPDF baseline
                # both methods' evaluate --json on the seed-13 test set, as data/models/README.md reports them
-               "comparison/kipode_seed13.json", "comparison/ipdf_seed13.json"}
+               "comparison/kipode_seed13.json", "comparison/ipdf_seed13.json",
+               "comparison/lmo_real.json"}  # lmo.pt on the 40 real LM-O images
 NOTEBOOKS = sorted(p for p in (REPO / "notebooks").rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 
 
