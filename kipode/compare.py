@@ -334,7 +334,11 @@ def compare_approximations(
     out = ApproximationComparison(recursion=recursion, levels=lv)
     specs: dict[str, object] = {}
     for name, spec in named.items():
-        if name == CALIBRATED:
+        if name == CALIBRATED and isinstance(spec, Calibrated):  # fitted already, on other crops: as given
+            tau = spec.tau
+            fit = spec.fit if hasattr(spec.fit, "tau_mean_ll") else None
+            out.calibration, out.calibration_cases = fit, int(getattr(fit, "n_cases", 0) or 0)
+        elif name == CALIBRATED:
             if not calibration_cases:
                 raise ValueError("calibration_cases: 'calibrated' fits its tau on validation crops; pass "
                                  "calibration_cases (disjoint from cases)")

@@ -217,3 +217,15 @@ def test_shards_merged_in_order_are_the_unsharded_comparison():
                 assert merged.results[name].objects[obj].credible_masses == o.credible_masses
     with pytest.raises(ValueError, match="parts: empty"):
         ApproximationComparison.merged([])
+
+
+def test_a_calibrated_approximation_fitted_elsewhere_is_used_as_given():
+    """Calibrated(fit) fitted on other crops (renders, say) needs no calibration_cases and scores as its
+    tau."""
+    from kipode.approximations import Calibrated, Tau
+
+    cases = _cases()
+    res = compare_approximations(cases, [Calibrated(4.0), Tau(4.0)], recursion=1, translation_steps=3,
+                                 progress=False)
+    assert res.taus["calibrated"] == 4.0
+    assert res.results["calibrated"].mean_ll == pytest.approx(res.results["tau=4"].mean_ll, abs=1e-12)
