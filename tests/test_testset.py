@@ -5,7 +5,8 @@ from pathlib import Path
 import pytest
 
 from kipode.data.bop import BopDataset
-from kipode.data.testset import TEST_SEED_OFFSET, cache_root, synthetic_test_set
+from kipode.data.testset import TEST_SEED_OFFSET, cache_root, cached_dataset, object_names, synthetic_test_set
+from kipode.objects import OBJECT_NAMES
 
 
 def test_cache_root_follows_kipode_cache_then_xdg_then_home(monkeypatch, tmp_path):
@@ -44,3 +45,30 @@ def test_synthetic_test_set_rejects_bad_arguments(tmp_path):
         synthetic_test_set(0, 2, objects=["teapot"], cache_dir=tmp_path)
     with pytest.raises(ValueError, match="images_per_object"):
         synthetic_test_set(0, 0, cache_dir=tmp_path)
+
+
+def test_cached_dataset_writes_once_and_an_interrupted_write_leaves_nothing_complete(tmp_path):
+    calls = []
+
+    def fails(folder):
+        (folder / "half.txt").write_text("x")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cached_dataset(tmp_path / "set", fails)
+    assert not (tmp_path / "set").exists() and list(tmp_path.iterdir()) == []
+
+    def writes(folder):
+        calls.append(folder)
+        (folder / "data.txt").write_text("ok")
+
+    root = cached_dataset(tmp_path / "set", writes)
+    assert root == tmp_path / "set" and (root / "data.txt").read_text() == "ok"
+    assert (root / ".complete").is_file()
+    assert cached_dataset(tmp_path / "set", writes) == root and len(calls) == 1
+
+
+def test_object_names_defaults_to_all_and_names_an_unknown_one():
+    assert object_names(None) == list(OBJECT_NAMES) and object_names(("box",)) == ["box"]
+    with pytest.raises(ValueError, match=r"objects: unknown \['boxx'\]"):
+        object_names(["boxx"])

@@ -50,8 +50,6 @@ import dataclasses
 import functools
 import math
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -71,8 +69,8 @@ from kipode.data.synthetic import (
     write_annotated_image,
     write_models,
 )
-from kipode.data.testset import TEST_SEED_OFFSET, cache_root
-from kipode.objects import OBJECT_NAMES, ObjectModel, default_objects, make_object
+from kipode.data.testset import TEST_SEED_OFFSET, cache_root, cached_dataset, object_names
+from kipode.objects import ObjectModel, default_objects, make_object
 from kipode.rendering import random_light, render_scene
 from kipode.so3 import project_to_so3
 
@@ -529,10 +527,7 @@ def synthetic_multiview_test_set(seed: int, groups_per_object: int, views: int, 
     Returns:
         The dataset's root folder (``BopDataset(root, split="test")`` reads it).
     """
-    objects = list(OBJECT_NAMES if objects is None else objects)
-    unknown = [o for o in objects if o not in OBJECT_NAMES]
-    if unknown or not objects:
-        raise ValueError(f"objects: unknown {unknown}; available names: {OBJECT_NAMES}")
+    objects = object_names(objects)
     for name, v in (("groups_per_object", groups_per_object), ("views", views)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name}: must be a positive int, got {v!r}")
@@ -542,36 +537,25 @@ def synthetic_multiview_test_set(seed: int, groups_per_object: int, views: int, 
         size += "-K" + "_".join(f"{x:g}" for x in np.asarray(K, dtype=np.float64).reshape(-1)[[0, 2, 4, 5]])
     root = base / (f"synthetic-multiview-seed{int(seed)}-n{groups_per_object}-v{views}{size}-"
                    f"{'-'.join(objects)}")
-    if (root / ".complete").exists():
-        return root
-    base.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=root.name + ".", dir=base))
-    try:
+
+    def write(folder: Path) -> None:
         models = [make_object(n) for n in objects]
         # One to three objects per scene: about two in five scenes show a given object of five.
         scenes = math.ceil(1.5 * groups_per_object * len(models) / 2.0) + 1
         for _ in range(12):
-            write_multiview_dataset(tmp, models, scenes=scenes, views=views,
+            write_multiview_dataset(folder, models, scenes=scenes, views=views,
                                     seed=int(seed) + MULTIVIEW_SEED_OFFSET, width=width, height=height, K=K,
                                     progress=progress)
-            ds = BopDataset(tmp, split="test")
+            ds = BopDataset(folder, split="test")
             counts: dict[int, int] = {}
             for g in group_records(ds.records, views):
                 oid = int(ds.records[g[0]].obj_id)
                 counts[oid] = counts.get(oid, 0) + 1
             short = [m.obj_id for m in models if counts.get(m.obj_id, 0) < groups_per_object]
             if not short:
-                break
+                return
             scenes = math.ceil(scenes * 1.4) + 1
-        else:
-            raise RuntimeError(f"synthetic multi-view test set: objects {short} still have fewer than "
-                               f"{groups_per_object} instances seen in all {views} views after {scenes} "
-                               "scenes")
-        (tmp / ".complete").write_text("ok\n")
-        if root.exists():
-            shutil.rmtree(root)
-        tmp.rename(root)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return root
+        raise RuntimeError(f"synthetic multi-view test set: objects {short} still have fewer than "
+                           f"{groups_per_object} instances seen in all {views} views after {scenes} scenes")
+
+    return cached_dataset(root, write)

@@ -13,14 +13,14 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from kipode.data.bop import BopDataset
 from kipode.data.synthetic import default_render_workers, write_dataset
 from kipode.objects import OBJECT_NAMES, make_object
 
-__all__ = ["synthetic_test_set", "cache_root", "TEST_SEED_OFFSET"]
+__all__ = ["synthetic_test_set", "cache_root", "cached_dataset", "object_names", "TEST_SEED_OFFSET"]
 
 
 def cache_root() -> Path:
@@ -61,20 +61,45 @@ def synthetic_test_set(seed: int, images_per_object: int, *, objects: Sequence[s
     Returns:
         The dataset's root folder (``BopDataset(root, split="test")`` reads it).
     """
-    objects = list(OBJECT_NAMES if objects is None else objects)
-    unknown = [o for o in objects if o not in OBJECT_NAMES]
-    if unknown or not objects:
-        raise ValueError(f"objects: unknown {unknown}; available names: {OBJECT_NAMES}")
+    objects = object_names(objects)
     if isinstance(images_per_object, bool) or not isinstance(images_per_object, int) or images_per_object < 1:
         raise ValueError(f"images_per_object: must be a positive int, got {images_per_object!r}")
     base = Path(cache_dir) if cache_dir is not None else cache_root()
     root = base / f"synthetic-test-seed{int(seed)}-n{images_per_object}-{'-'.join(objects)}"
+    return cached_dataset(root, lambda tmp: _write_synthetic(tmp, objects, images_per_object,
+                                                             int(seed) + TEST_SEED_OFFSET, progress))
+
+
+def object_names(objects: Sequence[str] | None) -> list[str]:
+    """``objects`` as a list of kipode's object names (default: all of them); an unknown name is an error."""
+    objects = list(OBJECT_NAMES if objects is None else objects)
+    unknown = [o for o in objects if o not in OBJECT_NAMES]
+    if unknown or not objects:
+        raise ValueError(f"objects: unknown {unknown}; available names: {OBJECT_NAMES}")
+    return objects
+
+
+def cached_dataset(root: str | os.PathLike, write: Callable[[Path], None]) -> Path:
+    """The dataset at ``root``, written by ``write(folder)`` unless a complete one is there.
+
+    ``write`` fills a temporary folder beside ``root``; a ``.complete`` marker is added and the folder
+    renamed to ``root`` only when it returns, so an interrupted run never leaves a set that looks
+    complete (the next call starts again).
+
+    Args:
+        root: the dataset's folder.
+        write: writes the whole dataset into the folder it is given.
+
+    Returns:
+        ``root`` as a ``Path``.
+    """
+    root = Path(root)
     if (root / ".complete").exists():
         return root
-    base.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=root.name + ".", dir=base))
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=root.name + ".", dir=root.parent))
     try:
-        _write_synthetic(tmp, objects, images_per_object, int(seed) + TEST_SEED_OFFSET, progress)
+        write(tmp)
         (tmp / ".complete").write_text("ok\n")
         if root.exists():
             shutil.rmtree(root)
