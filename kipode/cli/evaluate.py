@@ -174,6 +174,35 @@ def _run_own_density(args: argparse.Namespace, method, dataset, objects, root: P
     return 0
 
 
+def _pose_noise_blur(args: argparse.Namespace) -> float:
+    """The pose-uncertain oracle's blur in px: ``--oracle SIGMA`` when given, else 0.5."""
+    return args.oracle if args.oracle is not None else 0.5
+
+
+def _heatmap_source(args: argparse.Namespace, objects, names: dict[int, str]):
+    """Where the heatmaps come from: ``(method or None, keypoints, crop_size, description)``.
+
+    The oracles (``--oracle``, ``--oracle-pose-noise``) need no network: ``method`` is None, the
+    keypoints are the dataset's objects' own and the crops 64 px. Otherwise the checkpoint's method,
+    its keypoints and crop size, after checking that it knows the dataset's objects.
+    """
+    deg = args.oracle_pose_noise
+    if args.oracle is not None or deg is not None:
+        if deg is not None:
+            source = (f"pose-uncertain oracle heatmaps ({deg:g} degrees, blur {_pose_noise_blur(args):g} px, "
+                      "true position; "
+                      "the exact distribution is the reference)")
+        else:
+            kind = "symmetric oracle" if args.oracle_symmetric else "oracle"
+            source = f"{kind} heatmaps (sigma {args.oracle:g} px)"
+        return None, object_keypoints(objects), 64, source
+    method = load_method(args.checkpoint)
+    check_objects_match(method.meta, names, where=args.checkpoint or "the shipped model")
+    keypoints = keypoints_from_meta(method.meta) if method.uses_approximations else None
+    return (method, keypoints, int(method.meta.get("crop_size", 64)),
+            f"model {args.checkpoint or 'shipped default'}")
+
+
 def _run_views(args: argparse.Namespace) -> int:
     """``--views K`` (K > 1): the same instances scored with 1 .. K views fused
     (:mod:`kipode.multiview_eval`)."""
@@ -208,23 +237,12 @@ def _run_views(args: argparse.Namespace) -> int:
         raise ValueError(f"--dataset: {root} ({args.split}) has no usable records")
     objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
     names = {o.obj_id: o.name for o in objects}
-    if args.oracle is not None:
-        model = None
-        keypoints = object_keypoints(objects)
-        crop_size = 64
-        kind = "symmetric oracle" if args.oracle_symmetric else "oracle"
-        source = f"{kind} heatmaps (sigma {args.oracle:g} px)"
-    else:
-        method = load_method(args.checkpoint)
-        if not method.uses_approximations:
-            raise ValueError(f"--views: {args.checkpoint} is a {method.name} network, whose density is its "
-                             "own; views are fused through Ki-Pode's keypoint likelihoods (a Ki-Pode model "
-                             "or --oracle)")
-        model, meta = method.network, method.meta
-        check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
-        keypoints = keypoints_from_meta(meta)
-        crop_size = int(meta.get("crop_size", 64))
-        source = f"model {args.checkpoint or 'shipped default'}"
+    method, keypoints, crop_size, source = _heatmap_source(args, objects, names)
+    if method is not None and not method.uses_approximations:
+        raise ValueError(f"--views: {args.checkpoint} is a {method.name} network, whose density is its "
+                         "own; views are fused through Ki-Pode's keypoint likelihoods (a Ki-Pode model "
+                         "or --oracle)")
+    model = method.network if method is not None else None
     try:
         cams = scene_cameras(dataset, cameras)
     except ValueError as err:
@@ -316,27 +334,11 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--dataset: {root} ({args.split}) has no usable records")
     objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
     names = {o.obj_id: o.name for o in objects}
-    if args.oracle is not None or deg is not None:
-        model, meta = None, None
-        keypoints = object_keypoints(objects)
-        crop_size = 64
-        if deg is not None:
-            blur = args.oracle if args.oracle is not None else 0.5
-            source = (f"pose-uncertain oracle heatmaps ({deg:g} degrees, blur {blur:g} px, true position; "
-                      "the exact distribution is the reference)")
-        else:
-            kind = "symmetric oracle" if args.oracle_symmetric else "oracle"
-            source = f"{kind} heatmaps (sigma {args.oracle:g} px)"
-    else:
-        method = load_method(args.checkpoint)
-        model, meta = method.network, method.meta
-        check_objects_match(meta, names, where=args.checkpoint or "the shipped model")
-        if not method.uses_approximations:  # its own density (IPDF); not sharded: rank 0 does it all
-            return _run_own_density(args, method, dataset, objects, root, t_data=time.perf_counter() - t0) \
-                if ctx.main else 0
-        keypoints = keypoints_from_meta(meta)
-        crop_size = int(meta.get("crop_size", 64))
-        source = f"model {args.checkpoint or 'shipped default'}"
+    method, keypoints, crop_size, source = _heatmap_source(args, objects, names)
+    if method is not None and not method.uses_approximations:  # its own density (IPDF); rank 0 does it all
+        return _run_own_density(args, method, dataset, objects, root, t_data=time.perf_counter() - t0) \
+            if ctx.main else 0
+    model = method.network if method is not None else None
     t_data = time.perf_counter() - t0
     # Crop i is drawn from (seed, i) over the whole split, so an image's crop does not depend on
     # how many images are asked for; make_cases cuts only the first crops of each object.
@@ -351,7 +353,8 @@ def run(args: argparse.Namespace) -> int:
     if deg is not None:  # the oracle's heatmaps replace the plain ones (validation crops included)
         # A margin of half a crop on every side: a heatmap holds the exact marginal only within its
         # crop, and a turned object's keypoints leave a crop cut 20 % larger than the object.
-        cases, laws = pose_uncertain_oracle(cases, deg, blur=blur, seed=args.seed, margin=crop_size // 2)
+        cases, laws = pose_uncertain_oracle(cases, deg, blur=_pose_noise_blur(args), seed=args.seed,
+                                            margin=crop_size // 2)
     order = {id(c): i for i, c in enumerate(cases)}
     cases, val_cases = _split_per_object(cases, args.images_per_object)
     if laws is not None:
