@@ -13,7 +13,7 @@ Who does what:
   ``DistributedDataParallel`` (:func:`wrap`), and steps on its share of every global batch
   (:class:`kipode.data.loading.EpochSampler`); rank 0 alone logs, validates and writes checkpoints
   (:func:`is_main`), and :func:`barrier` makes the others wait where they read what it wrote.
-* Evaluation (:mod:`kipode.cli.evaluate`): the cases are cut into K contiguous blocks
+* Evaluation (:func:`kipode.pipeline.run_evaluation`): the cases are cut into K contiguous blocks
   (:func:`shard`), each process scores its own block, and :func:`gather` brings them to rank 0.
 * Data written once (a synthetic training or test set): rank 0 writes it while the others wait
   (:func:`main_first`).

@@ -249,6 +249,28 @@ def test_cli_evaluate_writes_the_json(tmp_path, capsys):
     assert main(["evaluate", "--oracle", "2", "--dataset", str(root), "--approx", "mixed"]) == 2
 
 
+def test_run_evaluation_returns_what_the_command_writes(tmp_path, capsys):
+    """The command line is a thin layer over the pipeline: the same options give the same numbers."""
+    from kipode.cli import main
+    from kipode.pipeline import EvalConfig, run_evaluation
+
+    root = _tiny_bop(tmp_path / "bop")
+    out = tmp_path / "cli.json"
+    assert main(["evaluate", "--oracle", "2", "--dataset", str(root), "--images-per-object", "2",
+                 "--recursion", "1", "--seed", "1", "--translation-steps", "3", "--approx", "coupled", "8",
+                 "--json", str(out), "--no-progress"]) == 0
+    written = json.loads(out.read_text())
+    js = run_evaluation(EvalConfig(oracle=2.0, dataset=str(root), images_per_object=2, recursion=1, seed=1,
+                                   translation_steps=3, approx=["coupled", "8"], progress=False))
+    assert "box" in capsys.readouterr().out
+    js = json.loads(json.dumps(js))  # as the file holds it
+    for d in (written, js):
+        d.pop("seconds")
+        for a in d["approximations"].values():
+            a.pop("seconds", None)
+    assert js == written and list(js["paired"]) == ["coupled - tau=8"]
+
+
 def _tiny_bop(root, n_images=4):
     from kipode.data.synthetic import write_dataset
     from kipode.objects import make_object
@@ -337,16 +359,14 @@ def test_the_protocol_takes_callable_approximations():
 def test_the_json_records_a_synthetic_seeds_role_and_warns_off_test_seeds(tmp_path, capsys):
     """Seed 1 chose the shipped model (data/seeds.toml): the command says so on the terminal and in
     the JSON."""
-    import argparse
+    from kipode.pipeline import EvalConfig, _finish, _seed_role
 
-    from kipode.cli.evaluate import _seed_role, _write_json
-
-    args = argparse.Namespace(dataset="synthetic", seed=1)
-    assert _seed_role(args) == "model-selection"
+    config = EvalConfig(dataset="synthetic", seed=1, json=str(tmp_path / "a.json"))
+    assert _seed_role(config) == "model-selection"
     assert "seed 1 has the role 'model-selection'" in capsys.readouterr().err
-    _write_json({"mean_ll": 1.0}, str(tmp_path / "a.json"), args)
+    returned = _finish({"mean_ll": 1.0}, config)
     written = json.loads((tmp_path / "a.json").read_text())
-    assert written == {"mean_ll": 1.0, "seed": 1, "seed_role": "model-selection"}
-    assert _seed_role(argparse.Namespace(dataset="synthetic", seed=13)) == "test"
+    assert written == returned == {"mean_ll": 1.0, "seed": 1, "seed_role": "model-selection"}
+    assert _seed_role(EvalConfig(dataset="synthetic", seed=13)) == "test"
     assert capsys.readouterr().err == ""
-    assert _seed_role(argparse.Namespace(dataset=str(tmp_path), seed=1)) is None  # a dataset on disk
+    assert _seed_role(EvalConfig(dataset=str(tmp_path), seed=1)) is None  # a dataset on disk

@@ -47,6 +47,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("kipode.methods",),
     ("kipode.calibration",),
     ("kipode.compare",),
+    # one path from an evaluation's options to its numbers (the CLI, scripts and notebooks call it)
+    ("kipode.pipeline",),
     ("kipode.train",),
     ("kipode.viz", "kipode.widgets"),
     ("kipode.recipes",),
