@@ -38,7 +38,15 @@ def field_docs(cls) -> dict[str, str]:
                 out[n] += " " + line.strip()
         elif not line.strip() and current:
             current = None
-    return {k: " ".join(v.split()) for k, v in out.items()}
+    return {k: _plain(" ".join(v.split())) for k, v in out.items()}
+
+
+def _plain(doc: str) -> str:
+    """A field doc as terminal text: reST roles and literals (``:mod:`a.b```, ````x````) as plain words;
+    ``%`` doubled, since argparse formats help with it."""
+    doc = re.sub(r":\w+:`~?([^`]+)`", r"\1", doc)
+    doc = re.sub(r"``([^`]+)``", r"\1", doc)
+    return doc.replace("%", "%%")
 
 
 def _base_type(tp):

@@ -8,7 +8,7 @@ A config is a plain dataclass: everything a run depends on, checked by :meth:`Tr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from kipode.data.crops import check_sigma
 
@@ -72,19 +72,21 @@ class TrainConfig:
         precision: ``"auto"`` (float16 autocast with a gradient scaler on CUDA, float32
             elsewhere), ``"fp16"`` (the same, CUDA only), ``"bf16"`` (bfloat16 autocast, CPU or
             CUDA) or ``"fp32"``.
-        train_split, val_split: BOP split names of a dataset folder (``val_split`` missing:
-            the last 5 % of the training images' crops are held out).
+        train_split: the BOP split of a dataset folder to train on.
+        val_split: the BOP split to validate on (missing: the last 5 % of the training images' crops
+            are held out).
         cache_gb: keep up to this many GB of decoded training images in memory.
         plot: draw ``loss_curve.png`` (at the end, and at epoch ends at most once a minute).
         progress: show tqdm progress bars (training steps, writing the synthetic data); the log
             lines are printed either way.
-        ipdf_hidden, ipdf_layers, ipdf_frequencies: with ``method="ipdf"``: the MLP's units per
-            layer, its hidden layers and the positional encoding's frequencies.
+        ipdf_hidden: with ``method="ipdf"``: the MLP's units per layer (IPDF's 256).
+        ipdf_layers: with ``method="ipdf"``: the MLP's hidden layers.
+        ipdf_frequencies: with ``method="ipdf"``: the positional encoding's frequencies.
         ipdf_queries_recursion: with ``method="ipdf"``: HEALPix level of each step's query grid
             (``72 * 8**s`` rotations besides the truth; 2: 4 608).
     """
 
-    method: str = "kipode"
+    method: str = field(default="kipode", metadata={"choices": METHODS})
 
     dataset: str = "synthetic"
     out: str = "runs/train"
@@ -96,9 +98,10 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seed: int = 0
     device: str = "cpu"
-    resume: bool = False
-    quick: bool = False
-    objects: list[str] | None = None
+    resume: bool = field(default=False, metadata={"action": "store_true"})
+    quick: bool = field(default=False, metadata={"action": "store_true", "help": (
+        "a handful of steps on a tiny set, in seconds (also on with KIPODE_QUICK=1 or CI=true)")})
+    objects: list[str] | None = field(default=None, metadata={"nargs": "+"})
     images_per_object: int = 400
     val_images_per_object: int = 8
     val_every: int = 500
@@ -108,7 +111,8 @@ class TrainConfig:
     max_steps: int | None = None
     threads: int | None = None
     workers: int = 0
-    augment: bool = True
+    augment: bool = field(default=True, metadata={"flag": "--no-augment", "action": "store_false",
+                                                  "help": "turn the augmentations off"})
     cutout: float = 0.0
     n_keypoints: int = 16
     sigma: float = 1.0
@@ -116,13 +120,15 @@ class TrainConfig:
     init: str | None = None
     init_backbone: str | None = None
     export: str | None = None
-    half: bool = False
-    precision: str = "auto"
+    half: bool = field(default=False, metadata={"action": "store_true"})
+    precision: str = field(default="auto", metadata={"choices": PRECISIONS})
     train_split: str = "train"
     val_split: str = "val"
     cache_gb: float = 4.0
-    plot: bool = True
-    progress: bool = True
+    plot: bool = field(default=True, metadata={"flag": "--no-plot", "action": "store_false",
+                                               "help": "draw no loss_curve.png"})
+    progress: bool = field(default=True, metadata={"flag": "--no-progress", "action": "store_false",
+                                                   "help": "no progress bars"})
     ipdf_hidden: int = 256
     ipdf_layers: int = 4
     ipdf_frequencies: int = 3

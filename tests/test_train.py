@@ -404,6 +404,28 @@ def test_cli_errors(tmp_path, capsys):
         main(["train", "--epochs", "many"])
 
 
+def test_the_train_command_has_one_option_per_config_field_with_its_default():
+    """Configs make the command line: every TrainConfig field is an option (help from its doc) whose
+    parsed default is the field's, and a value given reaches the config."""
+    import argparse
+    import dataclasses
+
+    from kipode._configs import from_args
+    from kipode.cli.train import _given, add_parser
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    add_parser(sub)
+    parser = sub.choices["train"]
+    dests = {a.dest: a for a in parser._actions}
+    for f in dataclasses.fields(TrainConfig):
+        assert f.name in dests and dests[f.name].help, f.name
+    args = parser.parse_args(["--no-augment", "--cutout", "0.5", "--objects", "box", "clamp"])
+    assert _given(args) == {"augment", "cutout", "objects"}
+    config = from_args(TrainConfig, args)
+    assert (config.augment, config.cutout, config.objects) == (False, 0.5, ["box", "clamp"])
+    assert dataclasses.replace(config, augment=True, cutout=0.0, objects=None) == TrainConfig()
+
+
 def test_cli_quick_mode_never_overrides_an_option_given(tmp_path, capsys):
     """The README's ``train --epochs 2 --quick`` trains 2 epochs (quick mode's 4-step cap lifted);
     ``--batch-size`` given wins too; the options not given take quick mode's values."""
