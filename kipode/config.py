@@ -135,7 +135,10 @@ class TrainConfig:
     ipdf_queries_recursion: int = 2
 
     def check(self) -> TrainConfig:
-        """Raise a ``ValueError`` naming the first bad option; return self."""
+        """Raise a ``ValueError`` naming the first bad option; return self.
+
+        The options of one method (IPDF's ``ipdf_*``) are checked by that method
+        (:func:`kipode.methods.check_run_config`), not here."""
         for name in ("epochs", "batch_size", "crop_size", "n_keypoints", "images_per_object", "log_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -155,16 +158,6 @@ class TrainConfig:
             raise ValueError(f"val_recursion: must be in 0..4, got {self.val_recursion}")
         if self.method not in METHODS:
             raise ValueError(f"method: must be one of {METHODS}, got {self.method!r}")
-        for name in ("ipdf_hidden", "ipdf_layers"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be a positive int, got {getattr(self, name)!r}")
-        if not isinstance(self.ipdf_frequencies, int) or self.ipdf_frequencies < 0:
-            raise ValueError(f"ipdf_frequencies: must be an int >= 0, got {self.ipdf_frequencies!r}")
-        if not isinstance(self.ipdf_queries_recursion, int) or not 0 <= self.ipdf_queries_recursion <= 3:
-            raise ValueError(f"ipdf_queries_recursion: must be in 0..3, got {self.ipdf_queries_recursion!r}")
-        if self.method == "ipdf" and (self.init_backbone or self.pretrained):
-            raise ValueError("init_backbone, pretrained: only for method 'kipode' (IPDF starts from random "
-                             "weights, as the comparison with Ki-Pode's first stage needs)")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision: must be one of {PRECISIONS}, got {self.precision!r}")
         if self.max_steps is not None and self.max_steps < 1:

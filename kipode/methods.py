@@ -45,6 +45,7 @@ __all__ = [
     "method_for",
     "method_for_run",
     "new_method",
+    "check_run_config",
     "load_method",
 ]
 
@@ -164,6 +165,10 @@ class KiPodeMethod:
         return cls(network, keypoints_from_meta(meta), ModelCard.from_metadata(meta), dict(meta))
 
     @classmethod
+    def check_config(cls, config: TrainConfig) -> None:
+        """Ki-Pode's options are TrainConfig's own (:meth:`TrainConfig.check`): nothing more to check."""
+
+    @classmethod
     def from_config(cls, network: KeypointUNet, config: TrainConfig, keypoints: dict) -> KiPodeMethod:
         return cls(network, keypoints)
 
@@ -232,6 +237,21 @@ class IPDFMethod:
                    dict(meta))
 
     @classmethod
+    def check_config(cls, config: TrainConfig) -> None:
+        """Raise a ``ValueError`` naming the first bad IPDF option of a run (``ipdf_*``)."""
+        for name in ("ipdf_hidden", "ipdf_layers"):
+            if not isinstance(getattr(config, name), int) or getattr(config, name) < 1:
+                raise ValueError(f"{name}: must be a positive int, got {getattr(config, name)!r}")
+        if not isinstance(config.ipdf_frequencies, int) or config.ipdf_frequencies < 0:
+            raise ValueError(f"ipdf_frequencies: must be an int >= 0, got {config.ipdf_frequencies!r}")
+        if not isinstance(config.ipdf_queries_recursion, int) or not 0 <= config.ipdf_queries_recursion <= 3:
+            raise ValueError(f"ipdf_queries_recursion: must be in 0..3, "
+                             f"got {config.ipdf_queries_recursion!r}")
+        if config.init_backbone or config.pretrained:
+            raise ValueError("init_backbone, pretrained: only for method 'kipode' (IPDF starts from random "
+                             "weights, as the comparison with Ki-Pode's first stage needs)")
+
+    @classmethod
     def from_config(cls, network: ipdf.IPDF, config: TrainConfig, keypoints: dict) -> IPDFMethod:
         return cls(network, config.ipdf_queries_recursion)
 
@@ -288,6 +308,14 @@ def method_for_run(network: torch.nn.Module, config: TrainConfig, keypoints: dic
     """The method of a training run's network, with the run's options (``config``) and keypoints."""
     network = getattr(network, "module", network)
     return _method_class(getattr(network, "method", "")).from_config(network, config, keypoints)
+
+
+def check_run_config(config: TrainConfig) -> TrainConfig:
+    """Check a run's settings: TrainConfig's own (:meth:`TrainConfig.check`), then its method's options
+    (``config.method``'s ``check_config``); raise a ``ValueError`` naming the first bad one; return it."""
+    config.check()
+    _method_class(config.method).check_config(config)
+    return config
 
 
 def new_method(config: TrainConfig, obj_ids: Sequence[int], keypoints: dict) -> PoseMethod:

@@ -83,6 +83,7 @@ from kipode.config import TrainConfig
 from kipode.data.bop import lmo_root
 from kipode.data.render_config import RenderConfig, render_dataset
 from kipode.history import join_histories
+from kipode.methods import check_run_config
 from kipode.train import train
 
 try:
@@ -220,7 +221,7 @@ def load_recipe(name_or_path: str | Path) -> Recipe:
             stages.append(Stage(run_name, name, opts))
     for s in stages:
         try:
-            TrainConfig(**s.options, out="x").check()
+            check_run_config(TrainConfig(**s.options, out="x"))
         except (TypeError, ValueError) as err:
             raise ValueError(f"{path} [[stage]] {s.group}: {err}") from err
     _check_shared_data(stages, path)
@@ -270,7 +271,8 @@ def _stage_config(stage: Stage, recipe: Recipe, out: Path, overrides: Mapping) -
     for key in ("init", "init_backbone"):
         if options.get(key) in names:
             options[key] = str(out / options[key] / "model.pt")
-    return TrainConfig(**{**options, **overrides, "out": str(out / stage.name), "resume": True}).check()
+    return check_run_config(TrainConfig(**{**options, **overrides, "out": str(out / stage.name),
+                                           "resume": True}))
 
 
 def _render(options: Mapping, out: Path, progress: bool) -> None:

@@ -69,7 +69,7 @@ from kipode.checkpoint import (
 from kipode.config import TrainConfig, quick_config
 from kipode.data.loading import EpochSampler, make_loader
 from kipode.data.training_set import TRAIN_SEED_OFFSET, VAL_SEED_OFFSET, make_datasets
-from kipode.methods import PoseMethod, method_for, method_for_run, new_method
+from kipode.methods import PoseMethod, check_run_config, method_for, method_for_run, new_method
 from kipode.model import KeypointUNet, load_imagenet_weights
 
 __all__ = [
@@ -460,7 +460,7 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     """
     from tqdm.auto import tqdm
 
-    config.check()
+    check_run_config(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     ctx = distributed.setup(config.device)  # torchrun's K processes, or rank 0 of 1 without it
@@ -537,7 +537,7 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     """
     from tqdm.auto import tqdm
 
-    config.check()
+    check_run_config(config)
     ctx = distributed.setup(config.device)
     log = (log or (lambda s: tqdm.write(s, file=sys.stderr))) if ctx.main else (lambda s: None)
     if config.threads:

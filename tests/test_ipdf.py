@@ -198,6 +198,8 @@ def test_training_lowers_the_loss_and_the_checkpoint_round_trips(tmp_path):
 
 
 def test_checkpoints_know_their_method(tmp_path):
+    from kipode.methods import check_run_config
+
     net = _net()
     path = save_checkpoint(tmp_path / "i.pt", net, model_metadata(net, None, crop_size=32))
     meta = load_model(path)[1]
@@ -207,7 +209,7 @@ def test_checkpoints_know_their_method(tmp_path):
     with pytest.raises(ValueError, match="ipdf"):
         check_same_network(meta, path, IPDF([1, 2], width=0.125, hidden=16, layers=2, frequencies=2), 32)
     with pytest.raises(ValueError, match="init_backbone"):
-        TrainConfig(method="ipdf", init_backbone="x.pt").check()
+        check_run_config(TrainConfig(method="ipdf", init_backbone="x.pt"))
     with pytest.raises(ValueError, match="method"):
         TrainConfig(method="spyropose").check()
 
@@ -231,3 +233,20 @@ def test_cli_evaluates_an_ipdf_checkpoint_on_the_same_protocol(tmp_path, monkeyp
     assert main(["evaluate", "--checkpoint", str(path), "--seed", "3", "--images-per-object", "1",
                  "--recursion", "1", "--approx", "independent", "--no-progress"]) != 0
     assert "approximations of the keypoint likelihood apply to Ki-Pode" in capsys.readouterr().err
+
+
+def test_ipdf_checks_its_own_options_and_ki_pode_ignores_them():
+    """IPDF's settings live with IPDF: a bad ``ipdf_*`` option is an error for an IPDF run only."""
+    from kipode.config import TrainConfig
+    from kipode.methods import check_run_config
+
+    bad = dict(ipdf_hidden=0)
+    assert check_run_config(TrainConfig(**bad)).ipdf_hidden == 0  # Ki-Pode never reads it
+    with pytest.raises(ValueError, match="ipdf_hidden: must be a positive int"):
+        check_run_config(TrainConfig(method="ipdf", **bad))
+    with pytest.raises(ValueError, match="ipdf_queries_recursion: must be in 0..3"):
+        check_run_config(TrainConfig(method="ipdf", ipdf_queries_recursion=4))
+    with pytest.raises(ValueError, match="init_backbone, pretrained: only for method 'kipode'"):
+        check_run_config(TrainConfig(method="ipdf", init_backbone="x.pt"))
+    with pytest.raises(ValueError, match="method: must be one of"):
+        check_run_config(TrainConfig(method="spyro"))
