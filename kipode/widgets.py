@@ -62,6 +62,7 @@ from kipode.distribution import LOG_UNIFORM, log_density_bound, rotation_distrib
 from kipode.keypoints import default_keypoints
 from kipode.likelihood import per_keypoint_log_likelihood as per_keypoint
 from kipode.likelihood import pose_log_likelihood as pose_ll
+from kipode.methods import load_method
 from kipode.model import predict_log_heatmaps
 from kipode.objects import OBJECT_NAMES
 from kipode.oracle import oracle_log_heatmaps
@@ -233,6 +234,21 @@ class ExplorerSession:
         result.log_likelihood, result.log_density, result.log_density_true
         png = session.mollweide_png(0, "coupled", 2, result.R)
     """
+
+    @classmethod
+    def from_checkpoint(cls, path=None, **options) -> ExplorerSession:
+        """A session over a trained method (:func:`kipode.methods.load_method`; ``None``: the shipped
+        model), with the other options of the constructor.
+
+        Raises:
+            ValueError: the checkpoint's method gives its density itself (IPDF): the explorer shows
+                keypoint heatmaps and their likelihood, which only Ki-Pode's networks have.
+        """
+        method = load_method(path)
+        if not method.uses_approximations:
+            raise ValueError(f"path: {path} is a {method.name} network, whose density is its own; the "
+                             "explorer shows keypoint heatmaps (a Ki-Pode model, or no model for the oracle)")
+        return cls(method.network, method.meta, **options)
 
     def __init__(self, model=None, meta=None, *, records=None, seed: int = 0, images_per_object: int = 3,
                  keypoints: Mapping[int, torch.Tensor] | None = None, oracle_sigma: float = 1.5,
@@ -540,8 +556,7 @@ class PoseExplorer:
 
     Example (in a notebook; the last line displays it)::
 
-        from kipode.checkpoint import load_model
-        explorer = PoseExplorer(*load_model(), seed=1)   # the shipped model; PoseExplorer() for the oracle
+        explorer = PoseExplorer.from_checkpoint(seed=1)  # the shipped model; PoseExplorer() for the oracle
         explorer.rx.value = 20.0                         # what dragging the slider does
         explorer.state["log_likelihood"], explorer.state["log_density"]
         explorer
@@ -556,6 +571,13 @@ class PoseExplorer:
                                   oracle_sigma=oracle_sigma, channels=channels,
                                   translation_steps=translation_steps)
         self._attach(session, recursion)
+
+    @classmethod
+    def from_checkpoint(cls, path=None, *, recursion: int = 2, **options) -> PoseExplorer:
+        """An explorer over a trained method's checkpoint (``None``: the shipped model);
+        :meth:`ExplorerSession.from_checkpoint` takes ``options``."""
+        _check_recursion(recursion)
+        return cls.from_session(ExplorerSession.from_checkpoint(path, **options), recursion=recursion)
 
     @classmethod
     def from_session(cls, session: ExplorerSession, *, recursion: int = 2) -> PoseExplorer:

@@ -339,3 +339,25 @@ def test_session_default_records_are_the_synthetic_test_set(tmp_path, monkeypatc
     monkeypatch.setattr(kipode.widgets, "synthetic_test_set", fake)  # the name the explorer imported
     s = ExplorerSession(seed=5, images_per_object=2, translation_steps=3)
     assert calls == [(5, 2)] and s.object_ids == (1,) and s.items[0]["image"].shape == (3, 64, 64)
+
+
+def test_from_checkpoint_loads_a_ki_pode_method_and_refuses_ipdf(tmp_path):
+    """The explorer loads models through the method protocol: a Ki-Pode checkpoint gives its network,
+    keypoints and names; an IPDF one, whose density is its own, is refused with its name."""
+    from kipode.baselines.ipdf import IPDF
+    from kipode.checkpoint import model_metadata, save_checkpoint
+    from kipode.model import KeypointUNet
+
+    items, kps = _items()
+    items = [{**it, "image": torch.rand(3, 64, 64)} for it in items]  # the network's crops: a multiple of 32
+    torch.manual_seed(0)
+    net = KeypointUNet([1, 2], 8, width=0.125)
+    meta = model_metadata(net, {1: kps[1], 2: kps[2]}, crop_size=64, names={1: "a", 2: "b"})
+    path = save_checkpoint(tmp_path / "k.pt", net, meta)
+    ex = PoseExplorer.from_checkpoint(path, records=items, recursion=1, channels=(0, 1), translation_steps=3)
+    assert ex.session.model is not None and ex.state["object"] == "a" and ex.error_html.value == ""
+    torch.testing.assert_close(ex.session.keypoints[2], kps[2])
+    ipdf = IPDF([1, 2], width=0.125, hidden=16, layers=2, frequencies=2)
+    bad = save_checkpoint(tmp_path / "i.pt", ipdf, model_metadata(ipdf, None, crop_size=64))
+    with pytest.raises(ValueError, match="is a ipdf network, whose density is its own"):
+        ExplorerSession.from_checkpoint(bad, records=items)
