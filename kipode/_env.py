@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["quick_mode"]
+__all__ = ["quick_mode", "cpu_has_native_bf16"]
 
 
 def quick_mode() -> bool:
@@ -17,3 +17,24 @@ def quick_mode() -> bool:
     if flag is not None:
         return flag.strip().lower() not in ("", "0", "false", "no")
     return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+#: The CPU flags of native bfloat16 arithmetic (x86: AVX512-BF16, AMX-BF16; Arm: the BF16 extension).
+BF16_FLAGS = ("avx512_bf16", "amx_bf16", "bf16")
+
+
+def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU computes in bfloat16 natively, from the flags of ``cpuinfo``; ``None`` when
+    the file cannot be read (not Linux). Without it, bfloat16 autocast is emulated: a training step
+    runs many times slower than in float32 (about 20x on 2 cores of an AMD EPYC with AVX2 only)."""
+    try:
+        with open(cpuinfo, encoding="utf-8") as f:
+            text = f.read()
+    except OSError:
+        return None
+    flags = set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip().lower() in ("flags", "features"):
+            flags.update(value.split())
+    return any(flag in flags for flag in BF16_FLAGS)

@@ -54,6 +54,7 @@ import torch
 from torch.utils.data import Dataset
 
 from kipode import distributed
+from kipode._env import cpu_has_native_bf16
 from kipode._io import atomic_write_text
 from kipode._rng import rng_state, seed_everything, set_rng_state
 from kipode.checkpoint import (
@@ -467,6 +468,9 @@ def fit(model: KeypointUNet, train_set: Dataset, config: TrainConfig, *, keypoin
     log = (log or (lambda s: tqdm.write(s, file=sys.stderr))) if ctx.main else (lambda s: None)
     device = _resolve_device(config.device)
     use_scaler, autocast_dtype = _precision(device, config.precision)
+    if device.type == "cpu" and autocast_dtype == torch.bfloat16 and cpu_has_native_bf16() is False:
+        log("warning: precision 'bf16' on a CPU without native bfloat16 (no avx512_bf16 / amx_bf16 flag): "
+            "it is emulated, many times slower than float32; give --precision fp32")
     # NHWC is oneDNN's native layout for convolutions: ~20 % faster training on the CPU, same maths.
     memory_format = torch.channels_last if device.type == "cpu" else torch.contiguous_format
     model.to(device, memory_format=memory_format)

@@ -68,3 +68,18 @@ def test_as_tensor_explicit_dtype_keeps_python_float_precision():
 
     x = as_tensor(math.pi / 2, "x", dtype=torch.float64)
     assert x.dtype == torch.float64 and float(x) == math.pi / 2
+
+
+def test_cpu_has_native_bf16_reads_the_cpu_flags(tmp_path):
+    from kipode._env import cpu_has_native_bf16
+
+    avx2 = tmp_path / "avx2"
+    avx2.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n\n"
+                    "processor\t: 1\nflags\t\t: fpu avx2\n")
+    zen4 = tmp_path / "zen4"
+    zen4.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 avx512_vnni\n")
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd bf16 i8mm\n")
+    assert cpu_has_native_bf16(str(avx2)) is False
+    assert cpu_has_native_bf16(str(zen4)) is True and cpu_has_native_bf16(str(arm)) is True
+    assert cpu_has_native_bf16(str(tmp_path / "missing")) is None
