@@ -12,13 +12,21 @@ measured here, so both methods' curves are on one clock: this machine's two core
 
 Usage:
     .venv/bin/python benchmarks/bench_training_methods.py            # about a minute
+    .venv/bin/python benchmarks/bench_training_methods.py --json data/models/reference_clock.json
     .venv/bin/python benchmarks/bench_training_methods.py --quick    # a smoke run
+
+``--json`` writes the seconds per step with the machine that measured them (its CPU model and the
+flags that decide its speed: AVX2, AVX512, AVX512-BF16, AMX), the torch version and the date: the
+reference clock of the compute ledger (``data/models/README.md``) when run on quiet cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
 import os
+import platform
 import time
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep (a shared 2-core machine)
@@ -55,9 +63,42 @@ def time_steps(model, data: dict, steps: int, **options) -> float:
     return (time.perf_counter() - t0) / steps
 
 
+def cpu_description() -> dict:
+    """The CPU's model name and the instruction-set flags that set a training step's speed (Linux)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name":
+                    model = value.strip()
+                elif key.strip() in ("flags", "Features"):
+                    flags.update(value.split())
+    except OSError:
+        pass
+    wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "bf16")
+    return {"model": model, "cores": os.cpu_count(), "flags": [f for f in wanted if f in flags]}
+
+
+def write_clock(path: str, rows, *, batch_size: int, crop_size: int, steps: int) -> None:
+    """The seconds per training step of each network, with what measured them, as JSON."""
+    clock = {"about": "seconds per training step (float32, width 0.5) measured side by side: the reference "
+                      "clock of data/models/README.md's compute ledger",
+             "command": "benchmarks/bench_training_methods.py --json " + path,
+             "date": datetime.date.today().isoformat(), "cpu": cpu_description(),
+             "threads": torch.get_num_threads(), "torch": torch.__version__,
+             "batch_size": batch_size, "crop_size": crop_size, "timed_steps": steps,
+             "step_seconds": {name: round(s, 4) for name, s in rows}}
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(json.dumps(clock, indent=1) + "\n")
+    print(f"wrote {path}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="a smoke run: few steps, recursion 1")
+    p.add_argument("--json", default=None, metavar="OUT",
+                   help="also write the step times here (the reference clock)")
     args = p.parse_args()
     steps, B, r, rec = (2, 10, 32, 1) if args.quick else (8, 32, 64, 3)
     g = torch.Generator().manual_seed(0)
@@ -74,6 +115,8 @@ def main() -> None:
     print(f"training, batch {B}, {r} x {r} crops, width 0.5, float32, {torch.get_num_threads()} threads:")
     for name, s in rows:
         print(f"  {name:<24} {s:6.3f} s/step  {B / s:6.1f} images/s  ratio to the U-Net {s / s_unet:5.2f}")
+    if args.json:
+        write_clock(args.json, rows, batch_size=B, crop_size=r, steps=steps)
 
     # Inference: each method's whole path from a crop to its rotation distribution (one crop at a time).
     n = 2 if args.quick else 6
