@@ -93,9 +93,9 @@ def test_the_rule_reads_prose_as_intended():
     assert not is_printed("0.4", {"0.4123"})
 
 
-# Lesson 10 is rewritten by the fair comparison (issue 30: its table by budget, its curves on one
-# clock); until then its prose quotes numbers of the old comparison that no cell prints.
-NOT_YET = {"10_ipdf_baseline": "issue 30 rewrites lesson 10's comparison and prose"}
+# Lessons whose prose is known to quote numbers no cell prints, each with the issue that fixes it (the xfail
+# is strict: a lesson that passes must leave this table). None at present.
+NOT_YET: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("notebook", [
