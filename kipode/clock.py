@@ -24,6 +24,8 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+from kipode.train import TrainState, train_step
+
 __all__ = ["seconds_per_step", "hours_on_clock", "first_at_or_above", "last_at_or_before"]
 
 
@@ -51,8 +53,6 @@ def seconds_per_step(methods: Mapping[str, object], batch: Mapping, *, steps: in
     Raises:
         ValueError: ``methods`` is empty or ``steps`` is below 1.
     """
-    from kipode.train import TrainState, train_step
-
     if not methods:
         raise ValueError("methods: need at least one method to time")
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:

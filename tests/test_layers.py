@@ -50,6 +50,8 @@ LAYERS: list[tuple[str, ...]] = [
     # one path from an evaluation's options to its numbers (the CLI, scripts and notebooks call it)
     ("kipode.pipeline",),
     ("kipode.train",),
+    # training steps of several methods timed side by side: one clock for runs of other machines
+    ("kipode.clock",),
     ("kipode.viz", "kipode.widgets"),
     ("kipode.recipes",),
     ("kipode.cli",),
