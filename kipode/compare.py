@@ -156,7 +156,7 @@ class ApproximationComparison:
                  f"{LOG_UNIFORM:.3f}, upper bound {upper_bound(self.recursion):.3f}"
                  + ("; KL(exact || approximation) in nats" if has_kl else ""),
                  f"{'object':<12}{'approximation':<{width}}{'n':>4}{'meanLL':>9}{'spread_deg':>11}{cov_head}"
-                 + (f"{'KL':>9}" if has_kl else "")]
+                 + (f"{'KL':>9}" if has_kl else "") + "   meanLL 95 % interval"]
 
         def line(first: str, label: str, res, name, n: int, obj: str | None) -> str:
             if obj is not None:  # one object's ObjectResult
@@ -168,7 +168,8 @@ class ApproximationComparison:
             if has_kl:
                 kl = self.kl_to_exact(name, obj) if name is not None else None
                 text += f"{kl:9.3f}" if kl is not None else f"{'-':>9}"
-            return text
+            iv = res.mean_ll_interval()
+            return text + f"   [{iv.lo:.2f}, {iv.hi:.2f}]"
 
         objects = list(rows[0][1].objects)
         for obj in objects:
@@ -178,6 +179,11 @@ class ApproximationComparison:
         n_all = sum(o.n for o in rows[0][1].objects.values())
         for k, (label, res, name) in enumerate(rows):
             lines.append(line("all objects" if k == 0 else "", label, res, name, n_all, None))
+        if len(self.results) > 1:  # a difference is a finding only when its paired interval excludes 0
+            lines.append("paired differences of meanLL on the same crops, with their 95 % intervals:")
+            for pair, d in self.paired().items():
+                lo, hi = d["ci"]
+                lines.append(f"  {pair:<{2 * width + 3}}{d['mean']:+8.3f}   [{lo:+.2f}, {hi:+.2f}]")
         if self.calibration is not None:
             fit = self.calibration
             lines.append(f"calibrated: tau {fit.tau_mean_ll:.3g} (meanLL-optimal, used; coverage-matching "

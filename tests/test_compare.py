@@ -82,6 +82,11 @@ def test_the_table_and_the_json_schema():
         assert d["ci"][0] <= d["mean"] <= d["ci"][1]
     table = res.table()
     assert all(name in table for name in res.names) and "all objects" in table and "KL" not in table
+    # every row's meanLL beside its interval, and the paired differences as the JSON has them
+    lo, hi = js["approximations"]["tau=4"]["mean_ll_ci"]
+    assert "meanLL 95 % interval" in table and f"[{lo:.2f}, {hi:.2f}]" in table
+    d = js["paired"]["coupled - tau=4"]
+    assert f"{d['mean']:+8.3f}   [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}]" in table
 
 
 def test_each_approximation_scores_as_evaluate_cases_does():
