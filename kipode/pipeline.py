@@ -184,6 +184,24 @@ def _pose_noise_blur(config: EvalConfig) -> float:
     return config.oracle if config.oracle is not None else 0.5
 
 
+def _bop_root(config: EvalConfig) -> Path:
+    """``config.dataset`` as a BOP dataset's root folder (an error naming it when it is not a folder)."""
+    root = Path(config.dataset)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
+    return root
+
+
+def _read_dataset(root: Path, split: str):
+    """``(dataset, objects, names)``: the split's records, the dataset's own objects (never another
+    dataset's) and ``{obj_id: name}``."""
+    dataset = BopDataset(root, split=split)
+    if not len(dataset):
+        raise ValueError(f"--dataset: {root} ({split}) has no usable records")
+    objects = dataset_objects(root, obj_ids=dataset.obj_ids)
+    return dataset, objects, {o.obj_id: o.name for o in objects}
+
+
 def _heatmap_source(config: EvalConfig, objects, names: dict[int, str]):
     """Where the heatmaps come from: ``(method or None, keypoints, crop_size, description)``.
 
@@ -235,14 +253,8 @@ def _run_views(config: EvalConfig) -> dict:
                              "its cameras (--cameras dataset)")
         root = synthetic_multiview_test_set(config.seed, config.images_per_object, K, progress=progress)
     else:
-        root = Path(config.dataset)
-        if not root.is_dir():
-            raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
-    dataset = BopDataset(root, split=config.split)
-    if not len(dataset):
-        raise ValueError(f"--dataset: {root} ({config.split}) has no usable records")
-    objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
-    names = {o.obj_id: o.name for o in objects}
+        root = _bop_root(config)
+    dataset, objects, names = _read_dataset(root, config.split)
     method, keypoints, crop_size, source = _heatmap_source(config, objects, names)
     if method is not None and not method.uses_approximations:
         raise ValueError(f"--views: {config.checkpoint} is a {method.name} network, whose density is its "
@@ -350,14 +362,8 @@ def run_evaluation(config: EvalConfig) -> dict | None:
         with distributed.main_first():  # rank 0 renders the test set, the others then read it
             root = synthetic_test_set(config.seed, config.images_per_object + n_cal, progress=progress)
     else:
-        root = Path(config.dataset)
-        if not root.is_dir():
-            raise FileNotFoundError(f"--dataset: {root} is not a folder (give 'synthetic' or a BOP root)")
-    dataset = BopDataset(root, split=config.split)
-    if not len(dataset):
-        raise ValueError(f"--dataset: {root} ({config.split}) has no usable records")
-    objects = dataset_objects(root, obj_ids=dataset.obj_ids)  # the dataset's own, never another's
-    names = {o.obj_id: o.name for o in objects}
+        root = _bop_root(config)
+    dataset, objects, names = _read_dataset(root, config.split)
     method, keypoints, crop_size, source = _heatmap_source(config, objects, names)
     if method is not None and not method.uses_approximations:  # its own density (IPDF); rank 0 does it all
         return _run_own_density(config, method, dataset, objects, root, t_data=time.perf_counter() - t0) \
