@@ -119,6 +119,10 @@ class PoseMethod(Protocol):
     def loss_floor(self, sigma: float) -> float | None:
         """The least value of the loss (Ki-Pode: the targets' entropy), or ``None`` without one."""
 
+    @classmethod
+    def check_config(cls, config: TrainConfig) -> None:
+        """Raise a ``ValueError`` naming the first bad option of a run that is the method's own."""
+
     def evaluate(self, items: Sequence[Mapping], *, recursion: int, names: Mapping[int, str] | None = None,
                  symmetries: Mapping[int, torch.Tensor] | None = None, seed: int = 0, progress: bool = False
                  ) -> tuple[EvaluationResult, float]:
