@@ -33,6 +33,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep
 
 import torch  # noqa: E402
 
+from kipode._env import cpu_info  # noqa: E402
 from kipode.baselines.ipdf import IPDF, predict_distributions  # noqa: E402
 from kipode.distribution import rotation_distribution  # noqa: E402
 from kipode.methods import IPDFMethod  # noqa: E402
@@ -65,17 +66,7 @@ def time_steps(model, data: dict, steps: int, **options) -> float:
 
 def cpu_description() -> dict:
     """The CPU's model name and the instruction-set flags that set a training step's speed (Linux)."""
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name":
-                    model = value.strip()
-                elif key.strip() in ("flags", "Features"):
-                    flags.update(value.split())
-    except OSError:
-        pass
+    model, flags = cpu_info() or (platform.processor() or platform.machine(), set())
     wanted = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "bf16")
     return {"model": model, "cores": os.cpu_count(), "flags": [f for f in wanted if f in flags]}
 
