@@ -5,6 +5,7 @@
 #
 # Extra JupyterLab flags:  make lab LAB_ARGS="--no-browser --port 8899"
 # Extra pytest flags:      make test PYTEST_ARGS="-x -k so3"   (and make lessons PYTEST_ARGS="-k 07")
+# Test processes:          make test TEST_WORKERS=4            (pytest-xdist; 0 runs in this process)
 
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -16,6 +17,10 @@ STAMP := $(VENV)/.kipode-installed
 TORCH_SPEC ?= torch==2.13.0
 LAB_ARGS ?=
 PYTEST_ARGS ?=
+# Two test processes (pytest-xdist), one notebook or test file each at a time (--dist loadfile keeps a
+# notebook's cells in order on one kernel): on two cores the suite takes about 5 1/2 minutes instead of 9,
+# since much of it waits on kernels, JupyterLab and subprocesses rather than computing.
+TEST_WORKERS ?= 2
 # JupyterLab refuses to run as root without --allow-root (CI and these machines run as root).
 ROOT_FLAG := $(shell [ "$$(id -u)" = 0 ] && echo --allow-root)
 
@@ -55,7 +60,7 @@ test: export KIPODE_COMPILE ?= 0
 test: export KIPODE_QUICK ?= 1
 test: $(STAMP) $(LAB_OVERRIDES) browser
 	$(PY) -m ruff check kipode tests benchmarks
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 # The lessons at full size (KIPODE_QUICK=0): every notebook re-executed under nbval, as its committed
 # outputs were made. Slow (notebook 07 alone takes minutes on two cores); `make test` stays quick.

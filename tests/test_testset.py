@@ -68,6 +68,21 @@ def test_cached_dataset_writes_once_and_an_interrupted_write_leaves_nothing_comp
     assert cached_dataset(tmp_path / "set", writes) == root and len(calls) == 1
 
 
+def test_cached_dataset_keeps_the_set_another_process_completed_first(tmp_path):
+    # The outer writer is overtaken: while it writes, "another process" (the nested call) completes the
+    # same set. The outer copy must be dropped, not renamed over a set someone may be reading.
+    def first(folder):
+        (folder / "who.txt").write_text("first")
+
+    def overtaken(folder):
+        cached_dataset(tmp_path / "set", first)
+        (folder / "who.txt").write_text("second")
+
+    root = cached_dataset(tmp_path / "set", overtaken)
+    assert (root / "who.txt").read_text() == "first" and (root / ".complete").is_file()
+    assert [p.name for p in tmp_path.iterdir()] == ["set"]  # no temporary copy left behind
+
+
 def test_object_names_defaults_to_all_and_names_an_unknown_one():
     assert object_names(None) == list(OBJECT_NAMES) and object_names(("box",)) == ["box"]
     with pytest.raises(ValueError, match=r"objects: unknown \['boxx'\]"):

@@ -84,7 +84,9 @@ def cached_dataset(root: str | os.PathLike, write: Callable[[Path], None]) -> Pa
 
     ``write`` fills a temporary folder beside ``root``; a ``.complete`` marker is added and the folder
     renamed to ``root`` only when it returns, so an interrupted run never leaves a set that looks
-    complete (the next call starts again).
+    complete (the next call starts again). Two processes that build the same set at once (the test
+    workers of ``pytest -n 2``) both write it; the first rename wins and the other copy is dropped, so
+    a complete set that another process may be reading is never replaced.
 
     Args:
         root: the dataset's folder.
@@ -101,9 +103,13 @@ def cached_dataset(root: str | os.PathLike, write: Callable[[Path], None]) -> Pa
     try:
         write(tmp)
         (tmp / ".complete").write_text("ok\n")
-        if root.exists():
-            shutil.rmtree(root)
-        tmp.rename(root)
+        if root.exists() and not (root / ".complete").exists():
+            shutil.rmtree(root, ignore_errors=True)  # an incomplete set left by an older version
+        try:
+            tmp.rename(root)
+        except OSError:  # another process renamed its copy first
+            if not (root / ".complete").exists():
+                raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
