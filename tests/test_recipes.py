@@ -193,6 +193,15 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
     assert (RECIPES_DIR.parent / "data" / "models" / "default.pt").is_file()
     quick = load_recipe("quick")
     assert len(quick.stages) >= 2
+    # issue 30's learning-rate sweep: IPDF on stage 1's data, only the peak lr differing, >= 100 val crops
+    sweep = load_recipe("ipdf_sweep")
+    lrs = [st.options["lr"] for st in sweep.stages]
+    assert len(set(lrs)) == len(lrs) >= 3
+    rest = [{k: v for k, v in st.options.items() if k != "lr"} for st in sweep.stages]
+    assert all(r == rest[0] for r in rest) and rest[0]["method"] == "ipdf"
+    stage1 = o["stage1"]
+    assert (rest[0]["images_per_object"], rest[0]["seed"]) == (stage1["images_per_object"], stage1["seed"])
+    assert rest[0]["val_images_per_object"] * 5 >= 100
 
 
 def test_the_lmo_recipe_renders_as_the_readme_did(tmp_path, monkeypatch):
