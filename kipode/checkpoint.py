@@ -456,9 +456,9 @@ def init_backbone_from_checkpoint(model: KeypointUNet, path: str | Path) -> dict
 
 
 def _repo_relative(args):
-    """A run's arguments with the absolute paths inside this repository made relative to it (a
-    shipped model's metadata names ``data/models/default.pt``, not the folder of the machine that
-    trained it)."""
+    """A run's arguments with the absolute paths inside this repository made relative to it, and those
+    outside it cut to their file name: a shipped model's metadata names ``data/models/default.pt``
+    and ``init_c10.pt``, never a folder (a temporary one, say) of the machine that trained it."""
     if not isinstance(args, Mapping):
         return args
     repo = Path(__file__).resolve().parents[1]
@@ -467,8 +467,8 @@ def _repo_relative(args):
         if isinstance(value, str) and os.path.isabs(value):
             try:
                 value = Path(value).resolve().relative_to(repo).as_posix()
-            except ValueError:
-                pass  # outside the repository: kept as the run recorded it
+            except ValueError:  # outside the repository: its folder means nothing on another machine
+                value = Path(value).name
         out[key] = value
     return out
 
@@ -486,7 +486,8 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
         dst: the ``.pt`` file to write; its folder is created.
         half: store the weights as float16.
 
-    The run's arguments that are absolute paths inside the repository are written relative to it.
+    The run's arguments that are absolute paths are written relative to the repository when inside
+    it, else as their file name (no folder of the training machine is shipped).
 
     Returns:
         ``dst``.

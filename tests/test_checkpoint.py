@@ -241,9 +241,8 @@ def test_export_model_recomputes_the_floor_from_sigma(tmp_path):
     assert dst == tmp_path / "ship" / "small.pt"
     shipped, shipped_meta = load_model(dst)
     assert shipped_meta["dtype"] == "float16"
-    # paths inside the repository are shipped relative to it; others as the run recorded them
-    assert shipped_meta["args"] == {"init_backbone": "data/models/default.pt", "out": "/elsewhere/run",
-                                    "lr": 1}
+    # paths inside the repository are shipped relative to it; others as their name, without the folder
+    assert shipped_meta["args"] == {"init_backbone": "data/models/default.pt", "out": "run", "lr": 1}
     for k, v in model.state_dict().items():
         assert torch.allclose(shipped.state_dict()[k].float(), v.float(), rtol=1e-3, atol=1e-3), k
     record = json.loads((tmp_path / "ship" / "small_history.json").read_text())
