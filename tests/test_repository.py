@@ -33,7 +33,10 @@ MODEL_FILES = {"README.md", "default.pt", "default_history.json", "default_loss_
                "ipdf.pt", "ipdf_history.json", "ipdf_loss_curve.png", "ipdf_train.log",  # the IPDF baseline
                # both methods' evaluate --json on the seed-13 test set, as data/models/README.md reports them
                "comparison/kipode_seed13.json", "comparison/ipdf_seed13.json",
-               "comparison/lmo_real.json"}  # lmo.pt on the 40 real LM-O images
+               # default.pt's stage 1 (commit 7dcf01e) on the same crops: the equal-data row
+               "comparison/kipode_equal_data_seed13.json",
+               "comparison/lmo_real.json",  # lmo.pt on the 40 real LM-O images
+               "reference_clock.json"}  # the compute ledger's seconds per training step
 NOTEBOOKS = sorted(p for p in (REPO / "notebooks").rglob("*.ipynb") if ".ipynb_checkpoints" not in p.parts)
 
 
