@@ -35,8 +35,8 @@ import torch  # noqa: E402
 
 from kipode._env import cpu_info  # noqa: E402
 from kipode.baselines.ipdf import IPDF, predict_distributions  # noqa: E402
-from kipode.clock import clock_key  # noqa: E402
 from kipode.distribution import rotation_distribution  # noqa: E402
+from kipode.ledger import clock_key  # noqa: E402
 from kipode.methods import IPDFMethod  # noqa: E402
 from kipode.model import KeypointUNet, predict_log_heatmaps  # noqa: E402
 from kipode.so3 import random_rotations  # noqa: E402

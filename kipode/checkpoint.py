@@ -43,6 +43,7 @@ from kipode import __version__
 from kipode._io import atomic_path, atomic_write_text
 from kipode.baselines.ipdf import IPDF
 from kipode.data.crops import target_entropy
+from kipode.ledger import load_reference_clock, reference_clock_path, with_reference_seconds
 from kipode.model import KeypointUNet
 
 __all__ = [
@@ -487,7 +488,9 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
         half: store the weights as float16.
 
     The run's arguments that are absolute paths are written relative to the repository when inside
-    it, else as their file name (no folder of the training machine is shipped).
+    it, else as their file name (no folder of the training machine is shipped). The training budget
+    (``meta["budget"]``) gains its hours on the reference clock (:func:`kipode.ledger.with_reference_seconds`)
+    when ``data/models/reference_clock.json`` times the model's network (width 0.5, 64 px, batch 32).
 
     Returns:
         ``dst``.
@@ -497,6 +500,11 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
     dst = Path(dst)
     model, meta = load_model(src)
     meta = dict(meta, args=_repo_relative(meta.get("args")))
+    if meta.get("budget") is not None and reference_clock_path().is_file():
+        try:
+            meta["budget"] = with_reference_seconds(meta["budget"], meta, load_reference_clock())
+        except ValueError:
+            pass  # a network the clock did not time (another width or crop size): no clock figure to give
     history = dict(meta.get("history", {}))
     if "sigma" in meta and history.get("entropy_floor") is not None:  # a heatmap loss's floor (Eq. 7)
         history["entropy_floor"] = target_entropy(float(meta["sigma"]), model.n_keypoints)

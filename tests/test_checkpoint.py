@@ -271,3 +271,23 @@ def test_a_training_budget_adds_the_budget_it_started_from():
     grown = training_budget(steps=10, batch_size=8, images=80, seconds=5.0, precision="bf16",
                             init={"budget": first}, init_path="stage1.pt", same_images=True)
     assert grown["total"]["images"] == 80  # the stages read one folder that grew: not 50 + 80
+
+
+def test_export_puts_the_budget_on_the_reference_clock_when_the_clock_times_the_network(tmp_path):
+    from kipode.checkpoint import training_budget
+    from kipode.ledger import load_reference_clock
+
+    step_s = load_reference_clock()["step_seconds"]["kipode"]
+    budget = training_budget(steps=1000, batch_size=32, images=50, seconds=60.0, precision="fp32")
+    shipped = KeypointUNet([1, 3], 4, width=0.5)  # the clock's setting: width 0.5, 64 px, batch 32
+    meta = model_metadata(shipped, _meta(shipped)[1], crop_size=64, names={1: "box", 3: "can"},
+                          budget=budget, args={"batch_size": 32})
+    _, out = load_model(export_model(save_checkpoint(tmp_path / "a.pt", shipped, meta), tmp_path / "s.pt"))
+    assert out["budget"]["run"]["reference_seconds"] == pytest.approx(1000 * step_s)
+    assert out["budget"]["total"]["reference_seconds"] == pytest.approx(1000 * step_s)
+    assert out["budget"]["reference_clock"]["step_seconds"] == step_s
+    # another width: the clock did not time it, the budget ships without a clock figure
+    small = _model()
+    meta = dict(_meta(small)[0], budget=budget)
+    _, out = load_model(export_model(save_checkpoint(tmp_path / "b.pt", small, meta), tmp_path / "t.pt"))
+    assert out["budget"] == budget

@@ -2,22 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
 
 from kipode.baselines.ipdf import IPDF
-from kipode.clock import (
-    clock_key,
-    first_at_or_above,
-    hours_on_clock,
-    last_at_or_before,
-    ledger_row,
-    load_reference_clock,
-    reference_step_seconds,
-    seconds_per_step,
-)
+from kipode.clock import first_at_or_above, hours_on_clock, last_at_or_before, seconds_per_step
 from kipode.data.loading import collate
 from kipode.methods import IPDFMethod, KiPodeMethod
 from kipode.model import KeypointUNet
@@ -56,38 +45,3 @@ def test_a_curve_on_the_clock():
     assert last_at_or_before(hours, values, 2.5) == -1.2
     assert last_at_or_before(hours, values, 0.5) is None
 
-
-def _clock(tmp_path, table, **extra):
-    path = tmp_path / "clock.json"
-    path.write_text(json.dumps({"step_seconds": table, "width": 0.5, "crop_size": 64, "batch_size": 32,
-                                **extra}))
-    return load_reference_clock(path)
-
-
-def test_a_ledger_row_puts_each_network_on_its_own_row_of_the_clock(tmp_path):
-    clock = _clock(tmp_path, {"kipode": 1.2, "ipdf/577": 0.4, "ipdf/4609": 3.6})
-    kipode_meta = {"method": "kipode", "width": 0.5, "crop_size": 64, "args": {"batch_size": 32}}
-    row = ledger_row({"steps": 6000, "crops_seen": 192000, "images": 2500, "seconds": 3600.0,
-                      "precision": "bf16"}, kipode_meta, clock)
-    assert row["reference_hours"] == pytest.approx(2.0) and row["hours"] == pytest.approx(1.0)
-    assert (row["steps"], row["crops_seen"], row["images"], row["precision"]) == (6000, 192000, 2500, "bf16")
-    # IPDF's step is the one of its query grid: level 1 -> 577 queries, level 2 -> 4 609
-    for level, seconds in ((1, 0.4), (2, 3.6)):
-        meta = {"method": "ipdf", "width": 0.5, "crop_size": 64,
-                "args": {"batch_size": 32, "ipdf_queries_recursion": level}}
-        assert reference_step_seconds(meta, clock) == seconds
-        assert ledger_row({"steps": 1000, "seconds": None}, meta, clock)["hours"] is None
-
-
-def test_the_reference_clock_refuses_what_it_did_not_time(tmp_path):
-    clock = _clock(tmp_path, {"kipode": 1.2})
-    with pytest.raises(ValueError, match="not the reference clock"):
-        reference_step_seconds({"method": "kipode", "width": 1.0, "crop_size": 64, "args": {}}, clock)
-    with pytest.raises(ValueError, match="no step time for 'ipdf/577'"):
-        reference_step_seconds({"method": "ipdf", "args": {"ipdf_queries_recursion": 1}}, clock)
-    with pytest.raises(ValueError, match="method"):
-        clock_key("spyropose")
-    with pytest.raises(FileNotFoundError, match="bench_training_methods.py --json"):
-        load_reference_clock(tmp_path / "missing.json")
-    with pytest.raises(ValueError, match="step_seconds"):
-        _clock(tmp_path, {"kipode": -1.0})

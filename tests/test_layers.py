@@ -34,6 +34,8 @@ LAYERS: list[tuple[str, ...]] = [
      "kipode.data.loading", "kipode.data.multiview_data",
      "kipode.config", "kipode.data.training_set", "kipode.data", "kipode.model"),
     ("kipode.baselines",),
+    # the compute ledger: a budget on the reference clock (read by checkpoint's export)
+    ("kipode.ledger",),
     ("kipode.checkpoint",),
     ("kipode.oracle",),
     # several views fused (the grids, normalisation and approximations of one view; data.crops' Gaussians)
