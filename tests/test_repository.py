@@ -103,3 +103,15 @@ def test_data_models_holds_only_the_shipped_model():
                        f"{sorted(MODEL_FILES)} (older records belong in git history, see its README)")
     missing = sorted({"README.md", "default.pt"} - tracked)
     assert not missing, f"data/models/ must track README.md and default.pt; missing: {missing}"
+
+
+@pytest.mark.parametrize("name", ["default.pt", "lmo.pt", "ipdf.pt"])
+def test_a_shipped_checkpoint_names_no_folder_of_the_machine_that_trained_it(name):
+    from kipode.checkpoint import load_checkpoint
+
+    meta = load_checkpoint(REPO / "data" / "models" / name)["meta"]
+    absolute = {k: v for k, v in (meta.get("args") or {}).items() if isinstance(v, str) and v.startswith("/")}
+    assert not absolute, f"data/models/{name}: its args name absolute paths {absolute}"
+    budget = meta.get("budget")
+    if budget is not None:  # issue 30's ledger: the whole budget, on the reference clock when known
+        assert budget["run"]["steps"] > 0 and (budget["init"] is None or "/" not in budget["init"])
