@@ -22,7 +22,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes"]
+__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "display_path"]
 
 
 @contextlib.contextmanager
@@ -70,3 +70,20 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def display_path(path: str | os.PathLike) -> str:
+    """``path`` as a line a user reads: a path under the home folder as ``~/...``, so that a log or a
+    notebook's output names the cache (``~/.cache/kipode/...``), not the account of the machine it ran on.
+
+    Example:
+        >>> display_path(Path.home() / ".cache" / "kipode" / "set")
+        '~/.cache/kipode/set'
+        >>> display_path("data/models/default.pt")
+        'data/models/default.pt'
+    """
+    path = Path(path)
+    try:
+        return "~/" + path.relative_to(Path.home()).as_posix()
+    except ValueError:
+        return str(path)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from kipode import distributed
+from kipode._io import display_path
 from kipode.cases import select_items
 from kipode.checkpoint import check_objects_match, keypoints_from_meta
 from kipode.compare import CALIBRATED, ApproximationComparison, compare_approximations, named_approximations
@@ -168,8 +169,8 @@ def _run_own_density(config: EvalConfig, method, dataset, objects, root: Path, *
                                 symmetries={o.obj_id: o.symmetries() for o in objects}, seed=config.seed,
                                 progress=config.progress)
     n = sum(o.n for o in result.objects.values())
-    print(f"kipode evaluate: {method.name} model {config.checkpoint} on {root} ({config.split}), "
-          f"seed {config.seed}")
+    print(f"kipode evaluate: {method.name} model {config.checkpoint} on {display_path(root)} "
+          f"({config.split}), seed {config.seed}")
     print(result.table())
     print(f"time: data {t_data:.1f} s, crops {t_crops:.1f} s, network + distributions {result.seconds:.1f} s "
           f"({1000 * result.seconds / n:.0f} ms per image)")
@@ -280,8 +281,8 @@ def _run_views(config: EvalConfig) -> dict:
                                         translation_steps=config.translation_steps, progress=progress)
                    for name, spec in named.items()}
     first = evaluations[next(iter(named))]
-    print(f"kipode evaluate: {source} on {root} ({config.split}), seed {config.seed}, 1 .. {K} views fused "
-          f"({cameras} cameras)")
+    print(f"kipode evaluate: {source} on {display_path(root)} ({config.split}), seed {config.seed}, "
+          f"1 .. {K} views fused ({cameras} cameras)")
     print(first.results[K].table())
     for name, ev in evaluations.items():
         print(f"\n{name}: " + ev.table())
@@ -404,7 +405,7 @@ def run_evaluation(config: EvalConfig) -> dict | None:
     comparison = ApproximationComparison.merged(parts) if ctx.world > 1 else comparison
     first = comparison.names[0]
     result = comparison.results[first]
-    print(f"kipode evaluate: {source} on {root} ({config.split}), seed {config.seed}")
+    print(f"kipode evaluate: {source} on {display_path(root)} ({config.split}), seed {config.seed}")
     print(result.table())
     if len(comparison.names) > 1 or laws is not None:
         print(f"\napproximations side by side ({len(cases)} test crops):")
