@@ -36,8 +36,7 @@ import torch  # noqa: E402
 from kipode._env import cpu_info  # noqa: E402
 from kipode.baselines.ipdf import IPDF, predict_distributions  # noqa: E402
 from kipode.distribution import rotation_distribution  # noqa: E402
-from kipode.ledger import clock_key  # noqa: E402
-from kipode.methods import IPDFMethod  # noqa: E402
+from kipode.methods import IPDFMethod, KiPodeMethod  # noqa: E402
 from kipode.model import KeypointUNet, predict_log_heatmaps  # noqa: E402
 from kipode.so3 import random_rotations  # noqa: E402
 from kipode.train import TrainState, train_step  # noqa: E402
@@ -73,8 +72,8 @@ def cpu_description() -> dict:
 
 
 def write_clock(path: str, rows, *, batch_size: int, crop_size: int, steps: int) -> None:
-    """The seconds per training step of each network (``rows``: (label, clock key, seconds)), with what
-    measured them, as JSON (:func:`kipode.clock.load_reference_clock` reads it)."""
+    """The seconds per training step of each network (``rows``: (label, ``PoseMethod.clock_key``,
+    seconds)), with what measured them, as JSON (:func:`kipode.ledger.load_reference_clock` reads it)."""
     clock = {"about": "seconds per training step (float32, width 0.5) measured side by side: the reference "
                       "clock of data/models/README.md's compute ledger",
              "command": "benchmarks/bench_training_methods.py --json " + path,
@@ -100,13 +99,13 @@ def main() -> None:
     torch.manual_seed(0)
     unet = KeypointUNet(OBJ_IDS, 16, width=0.5)
     s_unet = time_steps(unet, data, steps)
-    rows = [("kipode U-Net (Eq. 7)", clock_key("kipode"), s_unet)]
+    rows = [("kipode U-Net (Eq. 7)", KiPodeMethod.clock_key, s_unet)]
     for q in (1, 2):
         torch.manual_seed(0)
         net = IPDF(OBJ_IDS, width=0.5)
-        queries = 72 * 8**q + 1
-        rows.append((f"IPDF, {queries} queries", clock_key("ipdf", queries),
-                     time_steps(net, data, steps, method=IPDFMethod(net, queries_recursion=q))))
+        method = IPDFMethod(net, queries_recursion=q)
+        rows.append((f"IPDF, {72 * 8**q + 1} queries", method.clock_key,
+                     time_steps(net, data, steps, method=method)))
     print(f"training, batch {B}, {r} x {r} crops, width 0.5, float32, {torch.get_num_threads()} threads:")
     for name, _, s in rows:
         print(f"  {name:<24} {s:6.3f} s/step  {B / s:6.1f} images/s  ratio to the U-Net {s / s_unet:5.2f}")

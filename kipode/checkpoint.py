@@ -474,7 +474,8 @@ def _repo_relative(args):
     return out
 
 
-def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Path:
+def export_model(src: str | Path, dst: str | Path, *, half: bool = False,
+                 clock_key: str | None = None) -> Path:
     """Copy a trained ``model.pt`` to ``dst`` (optionally float16), with ``<stem>_loss_curve.png`` and
     ``<stem>_history.json`` beside it.
 
@@ -486,11 +487,14 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
         src: the trained checkpoint.
         dst: the ``.pt`` file to write; its folder is created.
         half: store the weights as float16.
+        clock_key: the method's name on the reference clock (``PoseMethod.clock_key``), to write the
+            budget's hours on that clock; ``None``: none written.
 
     The run's arguments that are absolute paths are written relative to the repository when inside
     it, else as their file name (no folder of the training machine is shipped). The training budget
     (``meta["budget"]``) gains its hours on the reference clock (:func:`kipode.ledger.with_reference_seconds`)
-    when ``data/models/reference_clock.json`` times the model's network (width 0.5, 64 px, batch 32).
+    when a ``clock_key`` is given and ``data/models/reference_clock.json`` times that network at the
+    model's setting (width 0.5, 64 px, batch 32).
 
     Returns:
         ``dst``.
@@ -500,9 +504,9 @@ def export_model(src: str | Path, dst: str | Path, *, half: bool = False) -> Pat
     dst = Path(dst)
     model, meta = load_model(src)
     meta = dict(meta, args=_repo_relative(meta.get("args")))
-    if meta.get("budget") is not None and reference_clock_path().is_file():
+    if clock_key is not None and meta.get("budget") is not None and reference_clock_path().is_file():
         try:
-            meta["budget"] = with_reference_seconds(meta["budget"], meta, load_reference_clock())
+            meta["budget"] = with_reference_seconds(meta["budget"], clock_key, meta, load_reference_clock())
         except ValueError:
             pass  # a network the clock did not time (another width or crop size): no clock figure to give
     history = dict(meta.get("history", {}))

@@ -7,9 +7,12 @@ step of each network, measured side by side on one machine; a run's hours on tha
 times its network's step. :func:`kipode.checkpoint.export_model` writes them into a shipped model's
 ``meta["budget"]``, and ``data/models/README.md``'s ledger table lists them.
 
+The clock's rows are named by each method's ``clock_key`` (:class:`kipode.methods.PoseMethod`:
+``"kipode"``, ``"ipdf/577"``, ...), so the ledger knows no method by name.
+
 Example:
     >>> clock = {"step_seconds": {"kipode": 1.8, "ipdf/577": 0.3}}
-    >>> reference_step_seconds({"method": "ipdf", "args": {"ipdf_queries_recursion": 1}}, clock)
+    >>> reference_step_seconds("ipdf/577", {"width": 0.5, "crop_size": 64}, clock)
     0.3
 """
 
@@ -20,28 +23,11 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
-__all__ = ["REFERENCE_CLOCK_NAME", "clock_key", "reference_clock_path", "load_reference_clock",
-           "reference_step_seconds", "ledger_row", "with_reference_seconds"]
+__all__ = ["REFERENCE_CLOCK_NAME", "reference_clock_path", "load_reference_clock", "reference_step_seconds",
+           "ledger_row", "with_reference_seconds"]
 
 #: The reference clock's file name, beside the shipped models.
 REFERENCE_CLOCK_NAME = "reference_clock.json"
-
-
-def clock_key(method: str, queries: int | None = None) -> str:
-    """The reference clock's name for a method's training step: ``"kipode"``, or ``"ipdf/<queries>"``
-    (IPDF's step costs more with more query rotations: ``72 * 8**s + 1`` at query level ``s``).
-
-    Example:
-        >>> clock_key("kipode"), clock_key("ipdf", 577)
-        ('kipode', 'ipdf/577')
-    """
-    if method == "kipode":
-        return "kipode"
-    if method == "ipdf":
-        if isinstance(queries, bool) or not isinstance(queries, int) or queries < 1:
-            raise ValueError(f"queries: IPDF's step needs its number of query rotations, got {queries!r}")
-        return f"ipdf/{queries}"
-    raise ValueError(f"method: the reference clock times 'kipode' and 'ipdf', got {method!r}")
 
 
 def reference_clock_path() -> Path:
@@ -69,8 +55,8 @@ def load_reference_clock(path: str | os.PathLike | None = None) -> dict:
     return clock
 
 
-def reference_step_seconds(meta: Mapping, clock: Mapping) -> float:
-    """The reference clock's seconds per training step for the network a checkpoint's metadata describes.
+def reference_step_seconds(key: str, meta: Mapping, clock: Mapping) -> float:
+    """The reference clock's seconds per training step for a method's network.
 
     The clock times width 0.5, 64 px crops and batch 32 (the shipped setting); a checkpoint of another
     setting is refused rather than put on a clock that did not time it. Ki-Pode's heads (16 channels
@@ -78,13 +64,13 @@ def reference_step_seconds(meta: Mapping, clock: Mapping) -> float:
     not tell apart.
 
     Args:
-        meta: a checkpoint's metadata (``"method"``, ``"width"``, ``"crop_size"``, ``"args"``).
+        key: the method's ``clock_key`` (``"kipode"``, ``"ipdf/4609"``, ...).
+        meta: a checkpoint's metadata, for its setting (``"width"``, ``"crop_size"``, ``args["batch_size"]``).
         clock: :func:`load_reference_clock`'s dict.
 
     Raises:
-        ValueError: the setting differs from the clock's, or the clock has no row for the network.
+        ValueError: the setting differs from the clock's, or the clock has no row for ``key``.
     """
-    method = meta.get("method", "kipode")
     args = meta.get("args") or {}
     setting = (float(meta.get("width", args.get("width", 0.5))),
                int(meta.get("crop_size", args.get("crop_size", 64))), int(args.get("batch_size", 32)))
@@ -92,21 +78,20 @@ def reference_step_seconds(meta: Mapping, clock: Mapping) -> float:
              int(clock.get("batch_size", 32)))
     if setting != timed:
         raise ValueError(f"meta: width, crop size and batch {setting} are not the reference clock's {timed}")
-    queries = 72 * 8 ** int(args.get("ipdf_queries_recursion", 2)) + 1 if method == "ipdf" else None
-    key = clock_key(method, queries)
     table = clock["step_seconds"]
     if key not in table:
         raise ValueError(f"clock: no step time for {key!r}; it has {sorted(table)}")
     return float(table[key])
 
 
-def ledger_row(budget: Mapping, meta: Mapping, clock: Mapping) -> dict:
+def ledger_row(budget: Mapping, key: str, meta: Mapping, clock: Mapping) -> dict:
     """One row of the compute ledger: a whole training budget on its own machine and on the reference clock.
 
     Args:
         budget: the budget's ``total`` (:func:`kipode.checkpoint.training_budget`: ``steps``,
             ``crops_seen``, ``images``, ``seconds``, ``precision``), over all stages.
-        meta: the checkpoint's metadata, for its network (:func:`reference_step_seconds`).
+        key: the method's ``clock_key``.
+        meta: the checkpoint's metadata, for its setting (:func:`reference_step_seconds`).
         clock: :func:`load_reference_clock`'s dict.
 
     Returns:
@@ -116,10 +101,10 @@ def ledger_row(budget: Mapping, meta: Mapping, clock: Mapping) -> dict:
 
     Example:
         >>> clock = {"step_seconds": {"kipode": 1.8}}
-        >>> ledger_row({"steps": 2000, "seconds": 7200.0}, {"method": "kipode"}, clock)["reference_hours"]
+        >>> ledger_row({"steps": 2000, "seconds": 7200.0}, "kipode", {}, clock)["reference_hours"]
         1.0
     """
-    step_s = reference_step_seconds(meta, clock)
+    step_s = reference_step_seconds(key, meta, clock)
     steps = int(budget["steps"])
     seconds = budget.get("seconds")
     return {"steps": steps, "crops_seen": budget.get("crops_seen"), "images": budget.get("images"),
@@ -127,24 +112,25 @@ def ledger_row(budget: Mapping, meta: Mapping, clock: Mapping) -> dict:
             "reference_step_seconds": step_s, "reference_hours": steps * step_s / 3600}
 
 
-def with_reference_seconds(budget: Mapping, meta: Mapping, clock: Mapping) -> dict:
+def with_reference_seconds(budget: Mapping, key: str, meta: Mapping, clock: Mapping) -> dict:
     """``budget`` (:func:`kipode.checkpoint.training_budget`'s) with ``reference_seconds`` in its ``run`` and
-    its ``total`` (steps times the clock's step for the network of ``meta``) and ``reference_clock``: the
-    clock's date, CPU and seconds per step, so the file says which clock its figures are on.
+    its ``total`` (steps times the clock's step for the method's ``key`` at the setting of ``meta``) and
+    ``reference_clock``: the clock's key, date, CPU and seconds per step, so the file says which clock
+    its figures are on.
 
     A ``total`` of ``None`` (the budget a run started from is unknown) stays ``None``.
 
     Example:
         >>> b = {"run": {"steps": 3600}, "total": {"steps": 7200}}
-        >>> out = with_reference_seconds(b, {"method": "kipode"}, {"step_seconds": {"kipode": 0.5}})
+        >>> out = with_reference_seconds(b, "kipode", {}, {"step_seconds": {"kipode": 0.5}})
         >>> out["run"]["reference_seconds"], out["total"]["reference_seconds"]
         (1800.0, 3600.0)
     """
-    step_s = reference_step_seconds(meta, clock)
+    step_s = reference_step_seconds(key, meta, clock)
     out = dict(budget)
     for part in ("run", "total"):
         if out.get(part) is not None:
             out[part] = dict(out[part], reference_seconds=int(out[part]["steps"]) * step_s)
-    out["reference_clock"] = {"file": REFERENCE_CLOCK_NAME, "date": clock.get("date"),
+    out["reference_clock"] = {"file": REFERENCE_CLOCK_NAME, "key": key, "date": clock.get("date"),
                               "cpu": (clock.get("cpu") or {}).get("model"), "step_seconds": step_s}
     return out

@@ -97,6 +97,8 @@ class PoseMethod(Protocol):
         meta: that checkpoint's metadata (``{}`` otherwise).
         uses_approximations: whether its density comes from a keypoint likelihood that the
             approximations of :mod:`kipode.approximations` shape (Ki-Pode), or is the network's own.
+        clock_key: the reference clock's name for its training step (:mod:`kipode.ledger`): what a
+            step costs depends on the method and on its options (IPDF's number of queries).
     """
 
     name: str
@@ -104,6 +106,7 @@ class PoseMethod(Protocol):
     card: ModelCard | None
     meta: dict
     uses_approximations: bool
+    clock_key: str
 
     def loss(self, images: torch.Tensor, batch: Mapping, *, net: torch.nn.Module | None = None,
              autocast_dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -163,6 +166,7 @@ class KiPodeMethod:
     meta: dict = field(default_factory=dict, repr=False)
     name: ClassVar[str] = KeypointUNet.method
     uses_approximations: ClassVar[bool] = True
+    clock_key: ClassVar[str] = KeypointUNet.method  # one U-Net step, whatever the run's options
 
     @classmethod
     def from_metadata(cls, network: KeypointUNet, meta: Mapping) -> KiPodeMethod:
@@ -233,6 +237,12 @@ class IPDFMethod:
     meta: dict = field(default_factory=dict, repr=False)
     name: ClassVar[str] = ipdf.IPDF.method
     uses_approximations: ClassVar[bool] = False
+
+    @property
+    def clock_key(self) -> str:
+        """``"ipdf/<queries>"``: a step scores the truth and ``72 * 8**s`` grid rotations (``s``: the
+        query level), and its cost grows with them."""
+        return f"{self.name}/{72 * 8 ** self.queries_recursion + 1}"
 
     @classmethod
     def from_metadata(cls, network: ipdf.IPDF, meta: Mapping) -> IPDFMethod:

@@ -83,7 +83,7 @@ from kipode.config import TrainConfig
 from kipode.data.bop import lmo_root
 from kipode.data.render_config import RenderConfig, render_dataset
 from kipode.history import join_histories
-from kipode.methods import check_run_config
+from kipode.methods import check_run_config, load_method
 from kipode.train import train
 
 try:
@@ -416,7 +416,7 @@ def run_recipe(recipe: Recipe | str | Path, out: str | Path, *, overrides: Mappi
     model = out / recipe.stages[-1].name / "model.pt"
     exported = None
     if export and ctx.main:
-        exported = str(export_model(model, export, half=half))
+        exported = str(export_model(model, export, half=half, clock_key=load_method(model).clock_key))
         log(f"exported the model to {exported}")
     distributed.barrier()
     log(f"recipe {recipe.name}: all {len(recipe.stages)} stages done; model {model}")

@@ -570,6 +570,8 @@ def train(config: TrainConfig, log: Callable[[str], None] | None = None) -> dict
     history = fit(model, train_set, config, keypoints=keypoints, val_items=val_items, names=names, log=log)
     result = dict(history, out=str(config.out), export=None)
     if config.export and ctx.main:
-        result["export"] = str(export_model(Path(config.out) / "model.pt", config.export, half=config.half))
+        clock_key = method_for_run(model, config, keypoints).clock_key  # its step on the reference clock
+        result["export"] = str(export_model(Path(config.out) / "model.pt", config.export, half=config.half,
+                                            clock_key=clock_key))
         log(f"exported the model to {config.export}")
     return result

@@ -282,12 +282,16 @@ def test_export_puts_the_budget_on_the_reference_clock_when_the_clock_times_the_
     shipped = KeypointUNet([1, 3], 4, width=0.5)  # the clock's setting: width 0.5, 64 px, batch 32
     meta = model_metadata(shipped, _meta(shipped)[1], crop_size=64, names={1: "box", 3: "can"},
                           budget=budget, args={"batch_size": 32})
-    _, out = load_model(export_model(save_checkpoint(tmp_path / "a.pt", shipped, meta), tmp_path / "s.pt"))
+    src = save_checkpoint(tmp_path / "a.pt", shipped, meta)
+    _, out = load_model(export_model(src, tmp_path / "s.pt", clock_key="kipode"))
     assert out["budget"]["run"]["reference_seconds"] == pytest.approx(1000 * step_s)
     assert out["budget"]["total"]["reference_seconds"] == pytest.approx(1000 * step_s)
     assert out["budget"]["reference_clock"]["step_seconds"] == step_s
     # another width: the clock did not time it, the budget ships without a clock figure
     small = _model()
     meta = dict(_meta(small)[0], budget=budget)
-    _, out = load_model(export_model(save_checkpoint(tmp_path / "b.pt", small, meta), tmp_path / "t.pt"))
+    _, out = load_model(export_model(save_checkpoint(tmp_path / "b.pt", small, meta), tmp_path / "t.pt",
+                                     clock_key="kipode"))
+    assert out["budget"] == budget
+    _, out = load_model(export_model(src, tmp_path / "u.pt"))  # no method named: no clock figure
     assert out["budget"] == budget

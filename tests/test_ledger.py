@@ -6,14 +6,17 @@ import json
 
 import pytest
 
+from kipode.baselines.ipdf import IPDF
 from kipode.ledger import (
-    clock_key,
     ledger_row,
     load_reference_clock,
     reference_clock_path,
     reference_step_seconds,
     with_reference_seconds,
 )
+from kipode.methods import IPDFMethod, KiPodeMethod
+
+SETTING = {"width": 0.5, "crop_size": 64, "args": {"batch_size": 32}}  # the clock's setting
 
 
 def _clock(tmp_path, table, **extra):
@@ -23,29 +26,30 @@ def _clock(tmp_path, table, **extra):
     return load_reference_clock(path)
 
 
-def test_a_ledger_row_puts_each_network_on_its_own_row_of_the_clock(tmp_path):
+def test_each_method_names_its_own_row_of_the_clock():
+    net = IPDF([1], width=0.125, hidden=8, layers=1, frequencies=1)
+    # IPDF's step scores the truth and 72 * 8**s grid rotations: its cost depends on the query level
+    assert [IPDFMethod(net, queries_recursion=s).clock_key for s in (0, 1, 2)] == ["ipdf/73", "ipdf/577",
+                                                                                   "ipdf/4609"]
+    assert KiPodeMethod.clock_key == "kipode"
+
+
+def test_a_ledger_row_is_the_budget_on_its_machine_and_on_the_clock(tmp_path):
     clock = _clock(tmp_path, {"kipode": 1.2, "ipdf/577": 0.4, "ipdf/4609": 3.6})
-    kipode_meta = {"method": "kipode", "width": 0.5, "crop_size": 64, "args": {"batch_size": 32}}
     row = ledger_row({"steps": 6000, "crops_seen": 192000, "images": 2500, "seconds": 3600.0,
-                      "precision": "bf16"}, kipode_meta, clock)
+                      "precision": "bf16"}, "kipode", SETTING, clock)
     assert row["reference_hours"] == pytest.approx(2.0) and row["hours"] == pytest.approx(1.0)
     assert (row["steps"], row["crops_seen"], row["images"], row["precision"]) == (6000, 192000, 2500, "bf16")
-    # IPDF's step is the one of its query grid: level 1 -> 577 queries, level 2 -> 4 609
-    for level, seconds in ((1, 0.4), (2, 3.6)):
-        meta = {"method": "ipdf", "width": 0.5, "crop_size": 64,
-                "args": {"batch_size": 32, "ipdf_queries_recursion": level}}
-        assert reference_step_seconds(meta, clock) == seconds
-        assert ledger_row({"steps": 1000, "seconds": None}, meta, clock)["hours"] is None
+    assert reference_step_seconds("ipdf/4609", SETTING, clock) == 3.6
+    assert ledger_row({"steps": 1000, "seconds": None}, "ipdf/577", SETTING, clock)["hours"] is None
 
 
 def test_the_reference_clock_refuses_what_it_did_not_time(tmp_path):
     clock = _clock(tmp_path, {"kipode": 1.2})
     with pytest.raises(ValueError, match="not the reference clock"):
-        reference_step_seconds({"method": "kipode", "width": 1.0, "crop_size": 64, "args": {}}, clock)
+        reference_step_seconds("kipode", {"width": 1.0, "crop_size": 64, "args": {}}, clock)
     with pytest.raises(ValueError, match="no step time for 'ipdf/577'"):
-        reference_step_seconds({"method": "ipdf", "args": {"ipdf_queries_recursion": 1}}, clock)
-    with pytest.raises(ValueError, match="method"):
-        clock_key("spyropose")
+        reference_step_seconds("ipdf/577", SETTING, clock)
     with pytest.raises(FileNotFoundError, match="bench_training_methods.py --json"):
         load_reference_clock(tmp_path / "missing.json")
     with pytest.raises(ValueError, match="step_seconds"):
@@ -61,10 +65,9 @@ def test_the_committed_reference_clock_loads_and_times_every_shipped_network():
 
 def test_with_reference_seconds_puts_run_and_total_on_the_clock_and_keeps_an_unknown_total(tmp_path):
     clock = _clock(tmp_path, {"kipode": 0.5}, date="2026-12-22", cpu={"model": "AMD EPYC"})
-    meta = {"method": "kipode", "width": 0.5, "crop_size": 64, "args": {"batch_size": 32}}
-    b = with_reference_seconds({"run": {"steps": 100}, "total": {"steps": 300}}, meta, clock)
+    b = with_reference_seconds({"run": {"steps": 100}, "total": {"steps": 300}}, "kipode", SETTING, clock)
     assert (b["run"]["reference_seconds"], b["total"]["reference_seconds"]) == (50.0, 150.0)
-    assert b["reference_clock"] == {"file": "reference_clock.json", "date": "2026-12-22", "cpu": "AMD EPYC",
-                                    "step_seconds": 0.5}
-    unknown = with_reference_seconds({"run": {"steps": 100}, "total": None}, meta, clock)
+    assert b["reference_clock"] == {"file": "reference_clock.json", "key": "kipode", "date": "2026-12-22",
+                                    "cpu": "AMD EPYC", "step_seconds": 0.5}
+    unknown = with_reference_seconds({"run": {"steps": 100}, "total": None}, "kipode", SETTING, clock)
     assert unknown["total"] is None and unknown["run"]["reference_seconds"] == 50.0
