@@ -95,6 +95,32 @@ class TauFit:
     n_cases: int
     levels: tuple[float, ...]
 
+    @classmethod
+    def from_scores(cls, taus: Sequence[float], mean_ll: Sequence[float],
+                    coverage: Sequence[dict[float, float]], n_cases: int, levels: Sequence[float]) -> TauFit:
+        """The two fitted taus from a grid's scores (:func:`fit_tau`'s rule, for any way of scoring).
+
+        Args:
+            taus: the grid, ascending; mean_ll, coverage: the scores at each grid tau; n_cases, levels:
+                as the attributes.
+        """
+        grid, lls, covs, lv = list(taus), list(mean_ll), list(coverage), tuple(levels)
+        k = max(range(len(grid)), key=lambda i: lls[i])
+        best = grid[k]
+        if 0 < k < len(grid) - 1:  # the vertex of the parabola through the best and its neighbours (log tau)
+            x = [math.log(grid[i]) for i in (k - 1, k, k + 1)]
+            y = [lls[i] for i in (k - 1, k, k + 1)]
+            d1, d2 = (y[1] - y[0]) / (x[1] - x[0]), (y[2] - y[1]) / (x[2] - x[1])
+            curv = (d2 - d1) / (x[2] - x[0])
+            if curv < 0:
+                vertex = (x[0] + x[1]) / 2 - d1 / (2 * curv)
+                if x[0] < vertex < x[2]:
+                    best = math.exp(vertex)
+        miss = [sum(abs(c[a] - a) for a in lv) / len(lv) for c in covs]
+        j = min(range(len(grid)), key=lambda i: (round(miss[i], 12), -lls[i]))
+        return cls(float(best), float(grid[j]), tuple(float(t) for t in grid), tuple(float(x) for x in lls),
+                   tuple(covs), int(n_cases), lv)
+
     def to_json(self) -> dict:
         """``{"tau_mean_ll", "tau_coverage", "n_cases", "taus", "mean_ll", "coverage": [{"0.5": ...}]}``."""
         return {"tau_mean_ll": float(self.tau_mean_ll), "tau_coverage": float(self.tau_coverage),
@@ -170,18 +196,4 @@ def fit_tau(cases, *, taus: Sequence[float] | None = None, recursion: int = 2,
                              progress=progress)
         lls.append(res.mean_ll)
         covs.append(res.coverage())
-    k = max(range(len(grid)), key=lambda i: lls[i])
-    best = grid[k]
-    if 0 < k < len(grid) - 1:  # the vertex of the parabola through the best and its neighbours, in log tau
-        x = [math.log(grid[i]) for i in (k - 1, k, k + 1)]
-        y = [lls[i] for i in (k - 1, k, k + 1)]
-        d1, d2 = (y[1] - y[0]) / (x[1] - x[0]), (y[2] - y[1]) / (x[2] - x[1])
-        curv = (d2 - d1) / (x[2] - x[0])
-        if curv < 0:
-            vertex = (x[0] + x[1]) / 2 - d1 / (2 * curv)
-            if x[0] < vertex < x[2]:
-                best = math.exp(vertex)
-    miss = [sum(abs(c[a] - a) for a in lv) / len(lv) for c in covs]
-    j = min(range(len(grid)), key=lambda i: (round(miss[i], 12), -lls[i]))
-    return TauFit(float(best), float(grid[j]), tuple(float(t) for t in grid), tuple(float(x) for x in lls),
-                  tuple(covs), len(cases), lv)
+    return TauFit.from_scores(grid, lls, covs, len(cases), lv)

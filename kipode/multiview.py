@@ -21,13 +21,17 @@ is exactly the single-view grid, so :func:`fused_rotation_distribution` of one v
 :func:`kipode.distribution.rotation_distribution` (it runs the same separable kernel,
 :func:`kipode.likelihood.grid_log_likelihood`); with several views every pose of the grid is
 scored by every view (the other cameras see the grid obliquely, so the separable kernel does not
-apply). The grid samples no depth: the depth that a second view pins down is held at the first
-camera's estimate (a 3-D translation grid is :func:`fused_log_likelihood` on any world points).
+apply). By default the grid samples no depth, as for one view; ``depth_steps = D > 1`` repeats the
+image-plane grid at ``D`` depths along the first camera's axis (a ``T x T x D`` box): a depth error in
+the first camera is a sideways shift in the others, which a second view sees and the image-plane
+grid alone cannot absorb.
 
 Normalisation is :mod:`kipode.distribution`'s: masses normalised in log space over all
-``M * T**2`` poses, the rotation marginal summed over translations, log densities w.r.t. the SO(3)
+``M * D * T**2`` poses, the rotation marginal summed over translations, log densities w.r.t. the SO(3)
 measure of volume ``pi**2`` (:meth:`RotationDistribution.from_log_density`); the translation
-marginal sums over rotations (:func:`fused_translation_marginal`). Coarse-to-fine is
+marginal sums over rotations (:func:`fused_translation_marginal`), and its mean is the views' own
+estimate of the position (:func:`fused_position`, a coarse first pass on which a fine grid can be
+centred). Coarse-to-fine is
 :func:`refined_fused_rotation_distribution`, the loop of
 :func:`kipode.distribution.refined_rotation_distribution` with the fused score.
 
@@ -40,7 +44,9 @@ The next best view (:func:`expected_information_gain`, :func:`information_gains`
 :func:`choose_next_view`). A candidate camera's heatmaps are predicted from the current belief:
 rotations are drawn from the fused distribution, the keypoints projected into the candidate's crop
 at the world position ``world_t``, and Gaussian heatmaps of the network's width ``sigma_px`` put
-at the projections (:func:`kipode.data.crops.gaussian_log_heatmaps`). The gain of a candidate is
+at the projections (:func:`kipode.data.crops.gaussian_log_heatmaps`; the width of the views seen so
+far is one choice, e.g. :func:`kipode.multiview_lab.entropy_width_px`, the Gaussian as uncertain as
+their heatmaps: a network's heatmaps are wider than its training targets). The gain of a candidate is
 the mutual information between the rotation and its heatmaps, ``E_y[KL(p(R | views, y) || p(R |
 views))]``, estimated over those draws (each term a KL, so the estimate is ``>= 0``). The
 candidate's image is not needed. The model's limits, by design: the translation is held at
@@ -67,6 +73,7 @@ from kipode.likelihood import (
     grid_log_likelihood,
     pose_log_likelihood,
     translation_grid,
+    translation_offsets,
 )
 from kipode.so3 import check_recursion, grid_size, healpix_grid, project_to_so3
 
@@ -80,6 +87,7 @@ __all__ = [
     "fused_rotation_distribution",
     "refined_fused_rotation_distribution",
     "fused_translation_marginal",
+    "fused_position",
     "camera_poses_from_object",
     "views_from_bop_poses",
     "expected_information_gain",
@@ -284,24 +292,38 @@ def pose_in_world(view: View, cam_R_obj, cam_t_obj) -> tuple[torch.Tensor, torch
 
 
 def world_translation_grid(views, world_t_prior, translation_steps: int = 11,
-                           translation_extent: float = 0.010) -> torch.Tensor:
-    """The fused translation grid: the first view's image-plane grid, in the world frame.
+                           translation_extent: float = 0.010, depth_steps: int = 1,
+                           depth_extent: float | None = None) -> torch.Tensor:
+    """The fused translation grid: the first view's image-plane grid, in the world frame, at each depth.
 
     ``t_est = cam_1_R_world @ world_t_prior + cam_1_t_world`` is the prior position in the first
-    camera; :func:`kipode.likelihood.translation_grid` ``(t_est, translation_steps,
-    translation_extent)`` is that camera's ``T x T`` grid ``t_est + (dx, dy, 0)``; each point is
-    mapped back by ``cam_1_R_world^T (t - cam_1_t_world)``. With the first camera at the world's
-    origin (identity, zero) it is the single-view grid around ``world_t_prior``, exactly.
+    camera; :func:`kipode.likelihood.translation_grid` ``(t_est + (0, 0, dz), translation_steps,
+    translation_extent)`` is that camera's ``T x T`` grid ``t_est + (dx, dy, dz)`` at each of the
+    ``D = depth_steps`` depth offsets ``dz`` (:func:`kipode.likelihood.translation_offsets` over
+    ``depth_extent``: one step is ``dz = 0``); each point is mapped back by ``cam_1_R_world^T (t -
+    cam_1_t_world)``. With the first camera at the world's origin (identity, zero) and one depth
+    step it is the single-view grid around ``world_t_prior``, exactly. The depth steps are for
+    several views: one camera barely sees a depth error, another camera sees it as a sideways shift.
 
     Args:
         views: a sequence of :class:`View` (only the first one's camera is read).
         world_t_prior: ``(3,)`` the prior object position in the world, metres.
         translation_steps: ``T``, points per image axis.
         translation_extent: the grid's side, metres.
+        depth_steps: ``D``, points along the first camera's optical axis (1: the prior's depth only).
+        depth_extent: the grid's depth, metres (default ``translation_extent``: a cube).
 
     Returns:
-        ``(T**2, 3)`` world positions, metres; row ``l * T + k`` has ``dy = offsets[l]``,
-        ``dx = offsets[k]`` in the first camera.
+        ``(D * T**2, 3)`` world positions, metres; row ``d * T**2 + l * T + k`` has ``dz =
+        depth_offsets[d]``, ``dy = offsets[l]``, ``dx = offsets[k]`` in the first camera.
+
+    Example:
+        >>> h = torch.full((1, 2, 2), -torch.log(torch.tensor(4.0)))
+        >>> K = torch.tensor([[10.0, 0.0, 0.5], [0.0, 10.0, 0.5], [0.0, 0.0, 1.0]])
+        >>> v = View(h, K, torch.eye(3), torch.zeros(3))
+        >>> g = world_translation_grid([v], torch.tensor([0.0, 0.0, 1.0]), 3, 0.002, depth_steps=3)
+        >>> g.shape, g[:, 2].unique().tolist()
+        (torch.Size([27, 3]), [0.9990000128746033, 1.0, 1.0010000467300415])
     """
     if isinstance(views, View):
         views = [views]
@@ -309,8 +331,24 @@ def world_translation_grid(views, world_t_prior, translation_steps: int = 11,
         raise ValueError("views: expected a non-empty sequence of kipode.multiview.View")
     t0 = _vector3(world_t_prior, "world_t_prior")
     cam_R_world, cam_t_world = _camera(views[0], t0.dtype, t0.device)
-    cam_t = translation_grid(cam_R_world @ t0 + cam_t_world, translation_steps, translation_extent)
-    return (cam_t - cam_t_world) @ cam_R_world  # (T**2, 3): cam_R_world^T (t - cam_t_world), as rows
+    t_est = cam_R_world @ t0 + cam_t_world  # (3,) the prior in the first camera
+    cam_t = torch.cat([translation_grid(t_est + dz, translation_steps, translation_extent)
+                       for dz in _depth_offsets(t_est, depth_steps, depth_extent, translation_extent)])
+    return (cam_t - cam_t_world) @ cam_R_world  # (D * T**2, 3): cam_R_world^T (t - cam_t_world), as rows
+
+
+def _depth_offsets(t_est: torch.Tensor, depth_steps, depth_extent, translation_extent) -> list[torch.Tensor]:
+    """The ``D`` offsets ``(0, 0, dz)`` ``(3,)`` of the depth grid, in ``t_est``'s dtype."""
+    if not is_positive_int(depth_steps):
+        raise ValueError(f"depth_steps: must be a positive int (1: no depth grid), got {depth_steps!r}")
+    extent = translation_extent if depth_extent is None else depth_extent
+    try:
+        dz = translation_offsets(depth_steps, extent, dtype=t_est.dtype, device=t_est.device)  # (D,)
+    except ValueError as err:
+        raise ValueError(f"depth_extent: must be a finite number >= 0 (metres), got {extent!r}") from err
+    unit = torch.zeros(3, dtype=t_est.dtype, device=t_est.device)
+    unit[2] = 1.0
+    return [z * unit for z in dz]
 
 
 # --------------------------------------------------------------------------- fusion
@@ -384,34 +422,41 @@ def fused_log_likelihood(views, keypoints, world_R_obj, world_t_obj, approx: App
     return total.reshape((*batch_R, *batch_t))  # a tuple: both batches may be empty
 
 
-def _rotation_marginal(views, kp, rotations, world_t_prior, translation_steps, translation_extent, approx,
-                       interpolation, chunk_size, compile) -> torch.Tensor:
+def _rotation_marginal(views, kp, rotations, world_t_prior, tgrid, approx, interpolation, chunk_size,
+                       compile) -> torch.Tensor:
     """``log sum_t exp(fused log-likelihood)`` ``(B,)`` at world rotations ``(B, 3, 3)`` over the fused grid.
 
-    One view: its camera's image-plane grid is the fused grid, so the separable kernel of
-    :func:`kipode.likelihood.grid_log_likelihood` runs (bitwise the single-view values when the
-    camera is the world's origin). Several: every pose is scored by every view.
+    ``tgrid`` is ``(translation_steps, translation_extent, depth_steps, depth_extent)``. One view: its
+    camera's image-plane grid at each depth is the fused grid, so the separable kernel of
+    :func:`kipode.likelihood.grid_log_likelihood` runs once per depth (bitwise the single-view values
+    when the camera is the world's origin and there is one depth). Several: every pose is scored by
+    every view.
     """
+    steps, extent, depth_steps, depth_extent = tgrid
     if len(views) == 1:
         view = views[0]
         dtype, device = kp.dtype, kp.device
         cam_R_world, cam_t_world = _camera(view, dtype, device)
         t0 = _vector3(world_t_prior, "world_t_prior").to(dtype=dtype, device=device)
+        t_est = cam_R_world @ t0 + cam_t_world  # (3,)
         approx_k = approx if view.approx is None else view.approx
-        return grid_log_likelihood(view.log_heatmaps, kp, cam_R_world @ rotations,
-                                   cam_R_world @ t0 + cam_t_world, view.K, translation_steps,
-                                   translation_extent, approx_k, interpolation,
-                                   context=view.context, chunk_size=chunk_size, compile=compile)
-    world_t = world_translation_grid(views, world_t_prior, translation_steps, translation_extent)  # (T^2, 3)
+        per_depth = [grid_log_likelihood(view.log_heatmaps, kp, cam_R_world @ rotations, t_est + dz, view.K,
+                                         steps, extent, approx_k, interpolation, context=view.context,
+                                         chunk_size=chunk_size, compile=compile)
+                     for dz in _depth_offsets(t_est, depth_steps, depth_extent, extent)]  # D x (B,)
+        return per_depth[0] if len(per_depth) == 1 else torch.logsumexp(torch.stack(per_depth, -1), -1)
+    world_t = world_translation_grid(views, world_t_prior, steps, extent, depth_steps,
+                                     depth_extent)  # (D T^2, 3)
     table = fused_log_likelihood(views, kp, rotations, world_t, approx,
-                                 interpolation=interpolation)  # (B, T^2)
+                                 interpolation=interpolation)  # (B, D T^2)
     return torch.logsumexp(table, -1)
 
 
 def fused_rotation_distribution(views, keypoints, world_t_prior, recursion: int = 3,
                                 translation_steps: int = 11, translation_extent: float = 0.010,
-                                approx: Approximation = COUPLED, *,
-                                interpolation="bilinear", chunk_size: int | None = None,
+                                approx: Approximation = COUPLED, *, depth_steps: int = 1,
+                                depth_extent: float | None = None, interpolation="bilinear",
+                                chunk_size: int | None = None,
                                 compile: bool | None = None) -> RotationDistribution:
     """The fused distribution of ``world_R_obj`` on the HEALPix grid, the translation marginalised.
 
@@ -419,8 +464,10 @@ def fused_rotation_distribution(views, keypoints, world_t_prior, recursion: int 
     :func:`fused_log_likelihood`; masses are normalised over all poses and summed over the
     translations, as :func:`kipode.distribution.rotation_distribution` does for one view. With one
     view whose camera is the world's origin (``cam_R_world`` the identity, ``cam_t_world`` zero)
-    the result *is* ``rotation_distribution(h, keypoints, K, world_t_prior, ...)`` (same kernel,
-    same grid); with one view anywhere it is that view's distribution carried into the world.
+    and one depth step the result *is* ``rotation_distribution(h, keypoints, K, world_t_prior, ...)``
+    (same kernel, same grid); with one view anywhere it is that view's distribution carried into the
+    world. The translations are summed out, so the result is a density over rotations alone, whatever
+    the translation grid (its log densities w.r.t. the SO(3) measure of volume ``pi**2``).
 
     Args:
         views: a sequence of :class:`View` (or one), all with ``N`` heatmaps.
@@ -430,6 +477,9 @@ def fused_rotation_distribution(views, keypoints, world_t_prior, recursion: int 
         translation_steps: ``T``, translation points per image axis of the first camera (11 in the paper).
         translation_extent: the translation grid's side, metres (0.010 in the paper).
         approx: the approximation of views without their own (default Eq. 6), or a spelling.
+        depth_steps: ``D``, translation points along the first camera's optical axis (1: the prior's
+            depth, as for one view; several views see a depth error as sideways shifts).
+        depth_extent: the depth grid's extent, metres (default ``translation_extent``).
         interpolation: ``"bilinear"`` or ``"nearest"``.
         chunk_size, compile: passed to :func:`kipode.likelihood.grid_log_likelihood` (one view only;
             several views run the chunked eager look-ups of :func:`fused_log_likelihood`).
@@ -438,14 +488,16 @@ def fused_rotation_distribution(views, keypoints, world_t_prior, recursion: int 
         A :class:`~kipode.distribution.RotationDistribution` over ``world_R_obj`` on
         ``healpix_grid(recursion)``, in the views' dtype.
 
-    Cost: one view as one crop; several views score all ``M * T**2`` poses once per view
-    (recursion 3 with 11 x 11 translations: 4.5 M poses, 71 M look-ups of 16 keypoints per view).
+    Cost: one view as one crop per depth step; several views score all ``M * D * T**2`` poses once
+    per view (recursion 3 with 11 x 11 translations: 4.5 M poses, 71 M look-ups of 16 keypoints per
+    view and depth step).
     """
     s = check_recursion(recursion)
     views, kp, dtype, device = _check_views(views, keypoints)
     approx = parse_approximation(approx)
     grid = healpix_grid(s, dtype=dtype, device=device)
-    ll = _rotation_marginal(views, kp, grid, world_t_prior, translation_steps, translation_extent, approx,
+    ll = _rotation_marginal(views, kp, grid, world_t_prior,
+                            (translation_steps, translation_extent, depth_steps, depth_extent), approx,
                             interpolation, chunk_size, compile)
     return RotationDistribution.from_log_density(s, ll.to(dtype))
 
@@ -453,7 +505,8 @@ def fused_rotation_distribution(views, keypoints, world_t_prior, recursion: int 
 def refined_fused_rotation_distribution(views, keypoints, world_t_prior, recursion: int = 5,
                                         coarse_recursion: int = 3, keep: int | None = None,
                                         translation_steps: int = 11, translation_extent: float = 0.010,
-                                        approx: Approximation = COUPLED, *, interpolation="bilinear",
+                                        approx: Approximation = COUPLED, *, depth_steps: int = 1,
+                                        depth_extent: float | None = None, interpolation="bilinear",
                                         chunk_size: int | None = None,
                                         compile: bool | None = None) -> RotationDistribution:
     """Coarse-to-fine fusion: :func:`kipode.distribution.refined_rotation_distribution` with the fused score.
@@ -465,8 +518,8 @@ def refined_fused_rotation_distribution(views, keypoints, world_t_prior, recursi
     partition. With one view at the world's origin it equals the single-view refined distribution.
 
     Args:
-        views, keypoints, world_t_prior, translation_steps, translation_extent, approx, interpolation,
-            chunk_size, compile: as for :func:`fused_rotation_distribution`.
+        views, keypoints, world_t_prior, translation_steps, translation_extent, approx, depth_steps,
+            depth_extent, interpolation, chunk_size, compile: as for :func:`fused_rotation_distribution`.
         recursion: the finest level.
         coarse_recursion: the densely scored level, ``<= recursion``.
         keep: cells refined per level (default ``72 * 8**coarse_recursion // 8``).
@@ -486,36 +539,77 @@ def refined_fused_rotation_distribution(views, keypoints, world_t_prior, recursi
     approx = parse_approximation(approx)
 
     def score(rotations):  # (m, 3, 3) -> (m,)
-        return _rotation_marginal(views, kp, rotations, world_t_prior, translation_steps, translation_extent,
-                                  approx, interpolation, chunk_size, compile)
+        return _rotation_marginal(views, kp, rotations, world_t_prior,
+                                  (translation_steps, translation_extent, depth_steps, depth_extent), approx,
+                                  interpolation, chunk_size, compile)
 
     return refine_by_score(score, recursion=hi, coarse_recursion=lo, keep=keep, dtype=dtype, device=device)
 
 
 def fused_translation_marginal(views, keypoints, world_t_prior, recursion: int = 3,
                                translation_steps: int = 11, translation_extent: float = 0.010,
-                               approx: Approximation = COUPLED, *,
+                               approx: Approximation = COUPLED, *, depth_steps: int = 1,
+                               depth_extent: float | None = None,
                                interpolation="bilinear") -> tuple[torch.Tensor, torch.Tensor]:
     """The fused distribution's translation marginal on :func:`world_translation_grid`.
 
     ``P(t) = sum_R P(R, t)`` over the HEALPix rotations (cells of equal volume), the masses normalised
-    over all ``M * T**2`` poses, as for :func:`fused_rotation_distribution`.
+    over all ``M * D * T**2`` poses, as for :func:`fused_rotation_distribution`.
 
     Args:
         views, keypoints, world_t_prior, recursion, translation_steps, translation_extent, approx,
-            interpolation: as for :func:`fused_rotation_distribution`.
+            depth_steps, depth_extent, interpolation: as for :func:`fused_rotation_distribution`.
 
     Returns:
-        ``(world_t (T**2, 3), log_mass (T**2,))``: the grid's world positions (metres) and the log of
+        ``(world_t (D * T**2, 3), log_mass (D * T**2,))``: the grid's world positions (metres) and the log of
         their masses, which sum to 1 (float64 masses; ``world_t`` in the views' dtype).
     """
     s = check_recursion(recursion)
     views, kp, dtype, device = _check_views(views, keypoints)
-    world_t = world_translation_grid(views, world_t_prior, translation_steps, translation_extent).to(dtype)
+    world_t = world_translation_grid(views, world_t_prior, translation_steps, translation_extent, depth_steps,
+                                     depth_extent).to(dtype)
     table = fused_log_likelihood(views, kp, healpix_grid(s, dtype=dtype, device=device), world_t, approx,
-                                 interpolation=interpolation)  # (M, T^2)
-    log_mass = torch.log_softmax(torch.logsumexp(table.to(torch.float64), 0), 0)  # (T^2,)
+                                 interpolation=interpolation)  # (M, D T^2)
+    log_mass = torch.log_softmax(torch.logsumexp(table.to(torch.float64), 0), 0)  # (D T^2,)
     return world_t, log_mass
+
+
+def fused_position(views, keypoints, world_t_prior, recursion: int = 1, translation_steps: int = 11,
+                   translation_extent: float = 0.010, approx: Approximation = COUPLED, *,
+                   depth_steps: int = 5, depth_extent: float | None = None,
+                   interpolation="bilinear") -> torch.Tensor:
+    """The views' own estimate of the object's position: the mean of a coarse fused translation marginal.
+
+    A first pass of coarse-to-fine in translation. :func:`fused_translation_marginal` on a coarse
+    rotation grid (``recursion``, default 1: 576 cells) times a 3-D box around ``world_t_prior``
+    (``translation_steps`` per image axis, ``depth_steps`` along the first camera's axis); its mean
+    ``sum_t P(t) t`` is a position between the grid's points. Several views pin the position down
+    better than any one view's estimate (each view sees the others' depth as a sideways shift), so
+    the fine grid is centred here instead of at the prior. Only the views' heatmaps are read.
+
+    Args:
+        views, keypoints, world_t_prior, translation_steps, translation_extent, approx, depth_steps,
+            depth_extent, interpolation: as for :func:`fused_translation_marginal`.
+        recursion: the coarse rotation grid's HEALPix level.
+
+    Returns:
+        ``(3,)`` world position, metres, in ``world_t_prior``'s floating dtype.
+
+    Example:
+        >>> h = torch.full((2, 4, 4), -torch.log(torch.tensor(16.0)))
+        >>> K = torch.tensor([[100.0, 0.0, 1.5], [0.0, 100.0, 1.5], [0.0, 0.0, 1.0]])
+        >>> kp = torch.tensor([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
+        >>> v = View(h, K, torch.eye(3), torch.zeros(3))  # a view that sees nothing: the grid's centre
+        >>> [round(x, 6) for x in fused_position([v], kp, torch.tensor([0.0, 0.0, 1.0]), 0, 3).tolist()]
+        [0.0, 0.0, 1.0]
+    """
+    world_t, log_mass = fused_translation_marginal(views, keypoints, world_t_prior, recursion,
+                                                   translation_steps, translation_extent, approx,
+                                                   depth_steps=depth_steps, depth_extent=depth_extent,
+                                                   interpolation=interpolation)
+    mean = (log_mass.exp()[:, None] * world_t.to(torch.float64)).sum(0)  # (3,)
+    t0 = as_tensor(world_t_prior, "world_t_prior")
+    return mean.to(t0.dtype if t0.is_floating_point() else world_t.dtype)
 
 
 # --------------------------------------------------------------------------- real data: LM-O's poses

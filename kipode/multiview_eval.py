@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
-from kipode.approximations import Approximation, parse_approximation
+from kipode.approximations import Approximation, Tau, parse_approximation
+from kipode.calibration import TauFit
 from kipode.cases import make_cases
 from kipode.data.crops import CropDataset
 from kipode.data.multiview_data import group_records, scene_cameras
@@ -50,10 +51,16 @@ from kipode.metrics import (
     check_levels,
     paired_mean_ll,
 )
-from kipode.multiview import View, fused_rotation_distribution, refined_fused_rotation_distribution
+from kipode.multiview import (
+    View,
+    fused_position,
+    fused_rotation_distribution,
+    refined_fused_rotation_distribution,
+)
 from kipode.so3 import check_recursion
 
-__all__ = ["ViewGroup", "make_view_groups", "fused_distribution_for", "ViewsEvaluation", "evaluate_views"]
+__all__ = ["ViewGroup", "make_view_groups", "fused_distribution_for", "ViewsEvaluation", "evaluate_views",
+           "fit_fused_tau"]
 
 
 def _positive_int(value, name: str) -> int:
@@ -222,7 +229,8 @@ def make_view_groups(dataset, keypoints: Mapping[int, torch.Tensor], *, views: i
 
 def fused_distribution_for(group: ViewGroup, k: int, recursion: int, approx: Approximation = COUPLED, *,
                            dense_max: int = DENSE_MAX_RECURSION, coarse_recursion: int | None = None,
-                           true_position: bool = False, translation_steps: int = 11):
+                           true_position: bool = False, translation_steps: int = 11, depth_steps: int = 1,
+                           relocate: bool = False):
     """The fused rotation distribution of a group's first ``k`` views, over ``cam_1_R_obj``.
 
     Dense up to ``dense_max`` (:func:`kipode.multiview.fused_rotation_distribution`), coarse-to-fine
@@ -238,6 +246,15 @@ def fused_distribution_for(group: ViewGroup, k: int, recursion: int, approx: App
         dense_max, coarse_recursion: the dense limit and the coarse level above it.
         true_position: centre the translation grid on the true position.
         translation_steps: translation grid points per image axis over 10 mm.
+        depth_steps: translation grid points along the first camera's axis over 10 mm, for ``k >= 2``
+            views (one view is the single-view protocol's grid, whatever ``depth_steps``:
+            :func:`kipode.multiview.world_translation_grid`).
+        relocate: for ``k >= 2`` views, centre the grid on the views' own estimate of the position
+            (:func:`kipode.multiview.fused_position`: a coarse pass over a 10 mm box, depth included)
+            instead of the mean of their position estimates; not with ``true_position``. Measured on
+            seed 41 (the oracle, 15 groups, recursion 4 from 2, 11 x 11 steps) it lifts 3 views'
+            meanLL as a 5-step depth grid does, at a fifth of the cost; on a coarse grid (recursion
+            2, 3 x 3 steps, 160 x 120 renders) it was measured to cost meanLL, hence off by default.
 
     Returns:
         A ``RotationDistribution``.
@@ -247,12 +264,32 @@ def fused_distribution_for(group: ViewGroup, k: int, recursion: int, approx: App
     views = group.views(k)
     kp = group.cases[0].keypoints
     t0 = group.prior_position(k, true_position=true_position)
+    if relocate and k > 1 and not true_position:
+        # Each view sees the others' depth error as a sideways shift: together they locate the object
+        # better than the mean of their estimates, and the fine grid is centred there.
+        t0 = fused_position(views, kp, t0, translation_steps=translation_steps, approx=approx)
+    # One view keeps the single-view protocol's grid: it barely sees its own depth error, and k = 1 is
+    # then the single-view number for the same crop.
+    depth = 1 if k == 1 else depth_steps
     if recursion <= dense_max:
-        return fused_rotation_distribution(views, kp, t0, recursion=recursion,
+        return fused_rotation_distribution(views, kp, t0, recursion=recursion, depth_steps=depth,
                                            translation_steps=translation_steps, approx=approx)
     coarse = min(dense_max if coarse_recursion is None else coarse_recursion, recursion - 1)
     return refined_fused_rotation_distribution(views, kp, t0, recursion=recursion, coarse_recursion=coarse,
-                                               translation_steps=translation_steps, approx=approx)
+                                               translation_steps=translation_steps, depth_steps=depth,
+                                               approx=approx)
+
+
+def _approximations_by_views(approx, views: int) -> dict[int, Approximation]:
+    """``k -> approximation`` for ``k = 1 .. views``: one for every ``k``, or a mapping with every ``k``."""
+    if not isinstance(approx, Mapping):
+        one = parse_approximation(approx)
+        return {k: one for k in range(1, views + 1)}
+    missing = [k for k in range(1, views + 1) if k not in approx]
+    if missing:
+        raise ValueError(f"approx: a mapping from the number of views needs every k = 1 .. {views}; "
+                         f"missing {missing}")
+    return {k: parse_approximation(approx[k]) for k in range(1, views + 1)}
 
 
 @dataclass
@@ -313,9 +350,11 @@ class ViewsEvaluation:
 
 
 def evaluate_views(groups: Sequence[ViewGroup], views: int | None = None, *, recursion: int = 3,
-                   approx: Approximation = COUPLED, levels: Sequence[float] = DEFAULT_LEVELS, seed: int = 0,
+                   approx: Approximation | Mapping[int, Approximation] = COUPLED,
+                   levels: Sequence[float] = DEFAULT_LEVELS, seed: int = 0,
                    dense_max: int = DENSE_MAX_RECURSION, true_position: bool = False,
-                   translation_steps: int = 11, progress: bool = True) -> ViewsEvaluation:
+                   translation_steps: int = 11, depth_steps: int = 1, coarse_recursion: int | None = None,
+                   relocate: bool = False, progress: bool = True) -> ViewsEvaluation:
     """Score every group with its first ``k = 1 .. views`` views fused: meanLL, coverage, spread.
 
     For each ``k`` the groups are scored in order by :meth:`kipode.metrics.ObjectResult.score`
@@ -327,12 +366,18 @@ def evaluate_views(groups: Sequence[ViewGroup], views: int | None = None, *, rec
         groups: the groups (:func:`make_view_groups`).
         views: ``K``, the most views fused (default: the fewest views of any group).
         recursion: HEALPix level (coarse-to-fine above ``dense_max``).
-        approx: every view's approximation.
+        approx: every view's approximation, or a mapping ``k -> approximation`` with every ``k = 1 ..
+            views`` (e.g. the fused tau of each number of views, :func:`fit_fused_tau`).
         levels: credible levels of the coverage.
         seed: seed of the tie-breaking draws.
         dense_max: highest level computed densely.
         true_position: centre the translation grid on the true position.
         translation_steps: translation grid points per image axis (the paper: 11).
+        depth_steps: translation grid points along the first camera's axis for ``k >= 2`` views
+            (:func:`fused_distribution_for`).
+        coarse_recursion: the densely scored level above ``dense_max`` (:func:`fused_distribution_for`).
+        relocate: centre the grid of ``k >= 2`` views on their own position estimate
+            (:func:`fused_distribution_for`).
         progress: show a progress bar.
 
     Returns:
@@ -353,18 +398,21 @@ def evaluate_views(groups: Sequence[ViewGroup], views: int | None = None, *, rec
     if views > fewest:
         raise ValueError(f"views: {views} views asked, but a group has only {fewest}")
     recursion = check_recursion(recursion)
-    approx = parse_approximation(approx)
+    by_k = _approximations_by_views(approx, views)
     levels = check_levels(levels)
     out = ViewsEvaluation(groups=len(groups))
     start = time.perf_counter()
-    bar = tqdm(total=views * len(groups), desc=f"fused distributions (recursion {recursion}, {approx.name})",
+    names = ", ".join(dict.fromkeys(a.name for a in by_k.values()))
+    bar = tqdm(total=views * len(groups), desc=f"fused distributions (recursion {recursion}, {names})",
                disable=not progress, unit="dist", file=sys.stderr)
     for k in range(1, views + 1):
-        result = EvaluationResult(recursion=recursion, approx=approx, levels=levels)
+        result = EvaluationResult(recursion=recursion, approx=by_k[k], levels=levels)
         gen = torch.Generator().manual_seed(int(seed))
         for g in groups:
-            dist = fused_distribution_for(g, k, recursion, approx, dense_max=dense_max,
-                                          true_position=true_position, translation_steps=translation_steps)
+            dist = fused_distribution_for(g, k, recursion, by_k[k], dense_max=dense_max,
+                                          coarse_recursion=coarse_recursion, true_position=true_position,
+                                          translation_steps=translation_steps, depth_steps=depth_steps,
+                                          relocate=relocate)
             result.objects.setdefault(g.name, ObjectResult(g.name)).score(dist, g.R, g.symmetries, gen)
             bar.update(1)
         out.results[k] = result
@@ -373,3 +421,47 @@ def evaluate_views(groups: Sequence[ViewGroup], views: int | None = None, *, rec
     for r in out.results.values():
         r.seconds = out.seconds / views
     return out
+
+
+def fit_fused_tau(groups: Sequence[ViewGroup], views: int | None = None, *, taus: Sequence[float],
+                  recursion: int = 3, levels: Sequence[float] = DEFAULT_LEVELS, seed: int = 0,
+                  **grid) -> dict[int, TauFit]:
+    """The calibrated tau of fused distributions, fitted for each number of views on calibration groups.
+
+    One view's tau (:func:`kipode.calibration.fit_tau`) assumes that each view's errors are its own;
+    a network's errors on one object seen from several sides are not independent (the same blind
+    spots, the same symmetric confusions), so a product of ``k`` views counts them ``k`` times and
+    the tau that calibrates one view is too sharp for several. Here every grid tau scores the groups
+    with :func:`evaluate_views` (``Tau(tau)`` in every view) and each ``k`` gets its own
+    :class:`kipode.calibration.TauFit` by ``fit_tau``'s rule (the meanLL-optimal tau, the parabola's
+    vertex in log tau, and the coverage-matching one). Use groups of a seed recorded as
+    ``tau-selection`` (:mod:`kipode.seeds`), never the test groups.
+
+    Args:
+        groups: the calibration groups (:func:`make_view_groups`).
+        views: ``K`` (default: the fewest views of any group).
+        taus: the grid of taus, each > 0.
+        recursion, levels, seed: as for :func:`evaluate_views`.
+        **grid: the fused grid, passed on to :func:`evaluate_views` (``dense_max``, ``coarse_recursion``,
+            ``translation_steps``, ``depth_steps``, ``true_position``).
+
+    Returns:
+        ``k -> TauFit`` for ``k = 1 .. K``.
+
+    Raises:
+        ValueError: naming ``taus`` (empty, or not positive numbers), or as :func:`evaluate_views`.
+    """
+    try:
+        grid_taus = sorted({Tau(float(t)).tau for t in taus})
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"taus: expected positive numbers, got {taus!r} ({err})") from err
+    if not grid_taus:
+        raise ValueError("taus: empty; give the grid of taus to score")
+    grid.setdefault("progress", False)
+    lv = check_levels(levels)
+    scored = [evaluate_views(groups, views, recursion=recursion, approx=Tau(t), levels=lv, seed=seed, **grid)
+              for t in grid_taus]
+    n = scored[0].groups
+    return {k: TauFit.from_scores(grid_taus, [ev.results[k].mean_ll for ev in scored],
+                                  [ev.results[k].coverage() for ev in scored], n, lv)
+            for k in sorted(scored[0].results)}

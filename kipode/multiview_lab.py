@@ -12,12 +12,12 @@ view's camera its world.
 :func:`next_view_trial` plays the next best view on one group. The belief is the fused distribution
 of the first view alone; the candidates are the group's other cameras (their images are not read);
 :func:`kipode.multiview.information_gains` predicts each candidate's gain from the belief (rotations
-drawn from it, Gaussian heatmaps of ``sigma_px`` at their projections, translation held at the
-first view's position estimate). Then every candidate is *really* fused with the first view, from
-its own heatmaps, and scored at the truth. So one trial gives the gains, the choice, and the
-log-likelihood of the truth after each possible second view: the next best view's is the chosen
-one's, a uniformly random choice's expected value is their mean, the best choice in hindsight
-their maximum.
+drawn from it, Gaussian heatmaps at their projections as uncertain as the first view's own,
+:func:`entropy_width_px`, translation held at the first view's position estimate). Then every
+candidate is *really* fused with the first view, from its own heatmaps, and scored at the truth.
+So one trial gives the gains, the choice, and the log-likelihood of the truth after each possible
+second view: the next best view's is the chosen one's, a uniformly random choice's expected value is
+their mean, the best choice in hindsight their maximum.
 """
 
 from __future__ import annotations
@@ -29,12 +29,13 @@ from dataclasses import dataclass
 import torch
 
 from kipode.approximations import Approximation, parse_approximation
+from kipode.evaluate import DENSE_MAX_RECURSION
 from kipode.likelihood import COUPLED
 from kipode.multiview import information_gains
 from kipode.multiview_eval import ViewGroup, fused_distribution_for
 
-__all__ = ["heatmap_width_px", "camera_angle_deg", "subgroup", "view_pairs", "NextViewTrial",
-           "next_view_trial"]
+__all__ = ["heatmap_width_px", "entropy_width_px", "camera_angle_deg", "subgroup", "view_pairs",
+           "NextViewTrial", "next_view_trial"]
 
 
 def _check_group(group) -> ViewGroup:
@@ -71,6 +72,41 @@ def heatmap_width_px(log_heatmaps) -> float:
     pu, pv = p.sum(-2), p.sum(-1)  # (N, r): the marginals over u (columns) and v (rows)
     var = [(q * ar**2).sum(-1) - (q * ar).sum(-1) ** 2 for q in (pu, pv)]  # 2 x (N,)
     return float(((var[0] + var[1]) / 2).clamp(min=0).sqrt().median())
+
+
+def entropy_width_px(log_heatmaps) -> float:
+    """The width of the Gaussian as uncertain as the heatmaps, ``sqrt(exp(H) / (2 pi e))`` pixels (a median).
+
+    ``H`` is each channel's entropy over the crop's pixels (nats; a pixel is one unit of area), and an
+    isotropic 2-D Gaussian of ``sigma`` pixels has entropy ``ln(2 pi e sigma**2)``: the width returned
+    is the median over channels of the Gaussian widths of equal entropy. Unlike a variance
+    (:func:`heatmap_width_px`), an entropy is not inflated by a far second peak or a long tail: a
+    heatmap split between two sharp peaks reads as a Gaussian of twice the area, not one spanning both
+    peaks. So it is the next best view's model of how sure the network is: the candidate's heatmaps
+    are predicted as sure as the views seen so far. Pixels make the entropy discrete: a heatmap
+    sharper than about half a pixel reads no less than ``1 / sqrt(2 pi e)``, about 0.24 px.
+
+    Args:
+        log_heatmaps: ``(N, r, r)`` log-softmax heatmaps ``[i, v, u]``, or ``(V, N, r, r)``: several
+            views' (the median over all their channels).
+
+    Returns:
+        The width in pixels.
+
+    Example:
+        >>> from kipode.data.crops import gaussian_log_heatmaps
+        >>> round(entropy_width_px(gaussian_log_heatmaps(torch.tensor([[20.0, 30.0]]), 64, 2.0)), 3)
+        2.0
+    """
+    h = torch.as_tensor(log_heatmaps)
+    if h.dim() not in (3, 4) or h.shape[-1] != h.shape[-2] or not h.is_floating_point():
+        raise ValueError(f"log_heatmaps: expected floating (N, r, r) or (V, N, r, r), got "
+                         f"{tuple(h.shape)} {h.dtype}")
+    logp = h.to(torch.float64).reshape(-1, h.shape[-2] * h.shape[-1])  # (V N, r r)
+    # 0 log 0 = 0: a pixel of no mass adds nothing (exp(-inf) * -inf would be nan)
+    H = -torch.where(torch.isfinite(logp), logp.exp() * logp, torch.zeros_like(logp)).sum(-1)  # (V N,)
+    sigma = (H.exp() / (2 * math.pi * math.e)).sqrt()
+    return float(sigma.median())
 
 
 def camera_angle_deg(group: ViewGroup, a: int = 0, b: int = 1) -> float:
@@ -162,7 +198,9 @@ class NextViewTrial:
 
 def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation = COUPLED, *,
                     sigma_px: float | None = None, samples: int = 32,
-                    generator: torch.Generator | None = None, translation_steps: int = 11) -> NextViewTrial:
+                    generator: torch.Generator | None = None, translation_steps: int = 11,
+                    depth_steps: int = 1, dense_max: int = DENSE_MAX_RECURSION,
+                    relocate: bool = False) -> NextViewTrial:
     """The next best view after ``group``'s first view, against every other choice (see the module).
 
     Args:
@@ -170,11 +208,12 @@ def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation 
             others are the candidates).
         recursion: HEALPix level of the belief and of the fused distributions.
         approx: every view's approximation, in the belief, the gains and the fusion.
-        sigma_px: the heatmap model's width of the gains, pixels (``None``: the first view's own,
-            :func:`heatmap_width_px`).
+        sigma_px: the heatmap model's width of the gains, pixels (``None``: the Gaussian as uncertain
+            as the first view's heatmaps, :func:`entropy_width_px`).
         samples: rotations drawn from the belief for the gains.
         generator: for the draws.
-        translation_steps: translation grid points per image axis of the fused distributions.
+        translation_steps, depth_steps, dense_max, relocate: the fused distributions' grid
+            (:func:`kipode.multiview_eval.fused_distribution_for`; coarse-to-fine above ``dense_max``).
 
     Returns:
         A :class:`NextViewTrial`.
@@ -183,15 +222,17 @@ def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation 
     if group.n_views < 2:
         raise ValueError(f"group: has {group.n_views} view; the next best view needs candidates")
     approx = parse_approximation(approx)
-    belief = fused_distribution_for(group, 1, recursion, approx, translation_steps=translation_steps)
+    grid = dict(translation_steps=translation_steps, depth_steps=depth_steps, dense_max=dense_max,
+                relocate=relocate)
+    belief = fused_distribution_for(group, 1, recursion, approx, **grid)
     views = group.views()
     first = group.cases[0]
-    sigma_px = heatmap_width_px(first.log_heatmaps) if sigma_px is None else sigma_px
+    sigma_px = entropy_width_px(first.log_heatmaps) if sigma_px is None else sigma_px
     gains = information_gains(belief, first.keypoints, views[1:], group.prior_position(1), sigma_px=sigma_px,
                               size=first.log_heatmaps.shape[-1], samples=samples, approx=approx,
                               generator=generator)  # (C,)
-    lls = [float(fused_distribution_for(subgroup(group, (0, c)), 2, recursion, approx,
-                                        translation_steps=translation_steps).log_likelihood(group.R))
+    lls = [float(fused_distribution_for(subgroup(group, (0, c)), 2, recursion, approx, **grid)
+                 .log_likelihood(group.R))
            for c in range(1, group.n_views)]
     return NextViewTrial(group.name, gains, int(torch.argmax(gains)), torch.tensor(lls, dtype=torch.float64),
                          float(belief.log_likelihood(group.R)))

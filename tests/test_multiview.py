@@ -20,6 +20,7 @@ from kipode.multiview import (
     choose_next_view,
     expected_information_gain,
     fused_log_likelihood,
+    fused_position,
     fused_rotation_distribution,
     fused_translation_marginal,
     information_gains,
@@ -236,6 +237,69 @@ def test_the_world_grid_is_the_first_cameras_image_plane():
     torch.testing.assert_close(grid[:, 0], torch.full((9,), 0.0, dtype=F64), atol=1e-12, rtol=0)
     torch.testing.assert_close(grid.mean(0), T_OBJ, atol=1e-12, rtol=0)
     torch.testing.assert_close(pose_in_camera(v, EYE, grid)[1][:, 2], torch.full((9,), 0.5, dtype=F64))
+
+
+def test_the_depth_grid_repeats_the_image_plane_along_the_first_cameras_axis():
+    camera = orbit(90.0)
+    v = View(smooth_random_log_heatmaps(2, 8), K_CROP, *camera)
+    plane = world_translation_grid([v], T_OBJ, 3, 0.002)
+    assert torch.equal(world_translation_grid([v], T_OBJ, 3, 0.002, depth_steps=1), plane)
+    box = world_translation_grid([v], T_OBJ, 3, 0.002, depth_steps=5, depth_extent=0.008)
+    assert box.shape == (45, 3)
+    in_cam = pose_in_camera(v, EYE, box)[1].reshape(5, 9, 3)  # (D, T^2, 3) in the first camera
+    depth = torch.tensor([-0.004, -0.002, 0.0, 0.002, 0.004], dtype=F64)
+    torch.testing.assert_close(in_cam[..., 2], 0.5 + depth[:, None].expand(5, 9), atol=1e-12, rtol=0)
+    for d in range(5):  # each depth is the image-plane grid moved along the optical axis
+        torch.testing.assert_close(in_cam[d, :, :2], pose_in_camera(v, EYE, plane)[1][:, :2], atol=1e-12,
+                                   rtol=0)
+    cube = world_translation_grid([v], T_OBJ, 3, 0.002, depth_steps=3)  # default: as deep as it is wide
+    assert sorted({round(float(z), 6) for z in pose_in_camera(v, EYE, cube)[1][:, 2]}) == [0.499, 0.5, 0.501]
+
+
+def test_the_depth_grid_of_one_view_runs_the_separable_kernel_per_depth(scene):
+    kp, R0 = scene
+    camera = orbit(30.0)
+    v = oracle_view(R0, kp, camera)
+    kw = dict(recursion=1, translation_steps=3, translation_extent=0.002, depth_steps=3)
+    fused = fused_rotation_distribution([v], kp, T_OBJ, **kw)
+    world_t = world_translation_grid([v], T_OBJ, 3, 0.002, depth_steps=3)  # (27, 3)
+    table = fused_log_likelihood([v], kp, fused.grid, world_t)  # (M, 27): the general path
+    expected = torch.log_softmax(torch.logsumexp(table, -1), 0) + math.log(len(fused)) + LOG_UNIFORM
+    torch.testing.assert_close(fused.log_density, expected, atol=1e-9, rtol=0)
+    assert float(fused.mass.sum()) == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(ValueError, match="depth_steps: must be a positive int"):
+        fused_rotation_distribution([v], kp, T_OBJ, recursion=1, depth_steps=0)
+    with pytest.raises(ValueError, match="depth_extent"):
+        world_translation_grid([v], T_OBJ, 3, 0.002, depth_steps=3, depth_extent=-1.0)
+
+
+def test_a_depth_grid_recovers_a_depth_error_that_a_second_view_sees(scene):
+    kp, _ = scene
+    R0 = so3.healpix_grid(1, dtype=F64)[77]  # on the grid, so the translation alone decides
+    views = [oracle_view(R0, kp, c, sigma=1.0) for c in (orbit(0.0), orbit(90.0))]
+    prior = T_OBJ + torch.tensor([0.0, 0.0, 0.004], dtype=F64)  # 4 mm too deep for camera 1
+    kw = dict(recursion=1, translation_steps=5, translation_extent=0.004)
+    flat_t, flat_mass = fused_translation_marginal(views, kp, prior, **kw)
+    world_t, log_mass = fused_translation_marginal(views, kp, prior, depth_steps=5, depth_extent=0.008, **kw)
+    assert world_t.shape == (125, 3) and float(log_mass.exp().sum()) == pytest.approx(1.0, abs=1e-12)
+    torch.testing.assert_close(world_t[int(log_mass.argmax())], T_OBJ, atol=1e-9, rtol=0)
+    assert float((flat_t[int(flat_mass.argmax())] - T_OBJ).norm()) >= 0.004  # no depth grid: stuck at 4 mm
+    # the pose itself fits both views better once the depth may move: the evidence is far larger
+    flat_ll = fused_log_likelihood(views, kp, R0, flat_t).max()
+    deep_ll = fused_log_likelihood(views, kp, R0, world_t).max()
+    assert float(deep_ll) > float(flat_ll) + 1.0
+
+
+def test_the_fused_position_finds_the_object_that_the_views_see(scene):
+    kp, R0 = scene
+    views = [oracle_view(R0, kp, c, sigma=1.0) for c in (orbit(0.0), orbit(90.0))]
+    prior = T_OBJ + torch.tensor([0.002, -0.001, 0.004], dtype=F64)  # 4 mm too deep for camera 1
+    found = fused_position(views, kp, prior)
+    assert found.shape == (3,) and found.dtype == F64
+    assert float((found - T_OBJ).norm()) < 1e-3 < float((prior - T_OBJ).norm())
+    # one view cannot tell its own depth: it moves the prior less along its axis than across it
+    alone = fused_position(views[:1], kp, prior)
+    assert abs(float(alone[0] - T_OBJ[0])) < 1e-3 and abs(float(alone[2] - T_OBJ[2])) > 1e-3
 
 
 # ------------------------------------------------------------------------------------- real data

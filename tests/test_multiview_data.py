@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from kipode.approximations import Tau
 from kipode.data.bop import BopDataset, lmo_root
 from kipode.data.bop_io import parse_camera_pose, read_json, write_json_atomic
 from kipode.data.multiview_data import (
@@ -26,7 +27,13 @@ from kipode.data.multiview_data import (
 from kipode.data.synthetic import write_dataset
 from kipode.evaluate import evaluate_cases
 from kipode.keypoints import default_keypoints
-from kipode.multiview_eval import ViewGroup, evaluate_views, fused_distribution_for, make_view_groups
+from kipode.multiview_eval import (
+    ViewGroup,
+    evaluate_views,
+    fit_fused_tau,
+    fused_distribution_for,
+    make_view_groups,
+)
 from kipode.objects import make_object
 from tests.helpers import one_thread  # noqa: F401  (autouse fixture: one intra-op thread)
 
@@ -295,6 +302,39 @@ def test_the_fused_frame_is_the_first_camera(groups):
         evaluate_views([], 1)
     d = fused_distribution_for(g, 2, 2, translation_steps=3)
     assert d.recursion == 2 and abs(float(d.mass.sum()) - 1.0) < 1e-5
+
+
+def test_relocating_the_grid_leaves_one_view_alone_and_keeps_two_normalised(groups):
+    g = groups[0]
+    kw = dict(translation_steps=3)
+    one = fused_distribution_for(g, 1, 2, relocate=True, **kw)
+    assert torch.equal(one.log_density, fused_distribution_for(g, 1, 2, relocate=False, **kw).log_density)
+    two = fused_distribution_for(g, 2, 2, relocate=True, **kw)
+    assert abs(float(two.mass.sum()) - 1.0) < 1e-5
+    # true_position needs no estimate: the same grid either way
+    truth = fused_distribution_for(g, 2, 2, true_position=True, relocate=True, **kw)
+    assert torch.equal(truth.log_density,
+                       fused_distribution_for(g, 2, 2, true_position=True, relocate=False, **kw).log_density)
+
+
+def test_the_fused_tau_is_fitted_per_number_of_views_as_evaluate_views_scores_it(groups):
+    fits = fit_fused_tau(groups, 2, taus=(16.0, 4.0), seed=0, **FAST)
+    assert set(fits) == {1, 2}
+    by_tau = {t: evaluate_views(groups, 2, approx=Tau(t), seed=0, **FAST) for t in (4.0, 16.0)}
+    for k, fit in fits.items():
+        assert fit.taus == (4.0, 16.0) and fit.n_cases == len(groups)
+        assert fit.mean_ll == pytest.approx([by_tau[t].results[k].mean_ll for t in (4.0, 16.0)], abs=1e-12)
+        assert fit.tau_mean_ll == max((4.0, 16.0), key=lambda t: by_tau[t].results[k].mean_ll)  # no vertex
+    # one approximation per number of views: each k scored as a run with that approximation alone
+    mixed = evaluate_views(groups, 2, approx={1: Tau(4.0), 2: Tau(16.0)}, seed=0, **FAST)
+    assert mixed.results[1].mean_ll == pytest.approx(by_tau[4.0].results[1].mean_ll, abs=1e-12)
+    assert mixed.results[2].mean_ll == pytest.approx(by_tau[16.0].results[2].mean_ll, abs=1e-12)
+    with pytest.raises(ValueError, match=r"approx: a mapping .* missing \[2\]"):
+        evaluate_views(groups, 2, approx={1: Tau(4.0)}, **FAST)
+    with pytest.raises(ValueError, match="taus: empty"):
+        fit_fused_tau(groups, 2, taus=(), **FAST)
+    with pytest.raises(ValueError, match="taus: expected positive numbers"):
+        fit_fused_tau(groups, 2, taus=(-1.0,), **FAST)
 
 
 def test_evaluate_views_writes_views_and_by_views(mv_root, tmp_path, capsys, groups):

@@ -12,7 +12,14 @@ from kipode.camera import project, transform_points
 from kipode.data.crops import gaussian_log_heatmaps
 from kipode.metrics import EvalCase
 from kipode.multiview_eval import ViewGroup, fused_distribution_for
-from kipode.multiview_lab import camera_angle_deg, heatmap_width_px, next_view_trial, subgroup, view_pairs
+from kipode.multiview_lab import (
+    camera_angle_deg,
+    entropy_width_px,
+    heatmap_width_px,
+    next_view_trial,
+    subgroup,
+    view_pairs,
+)
 from kipode.oracle import oracle_log_heatmaps
 from tests.helpers import GEN, K_CROP, T_OBJ, object_keypoints, one_thread  # noqa: F401
 
@@ -51,6 +58,23 @@ def test_heatmap_width_reads_a_gaussians_sigma():
     assert heatmap_width_px(two - math.log(2)) > 5  # two peaks 24 px apart read wide
     with pytest.raises(ValueError, match="log_heatmaps"):
         heatmap_width_px(torch.zeros(4, 8))
+
+
+def test_entropy_width_reads_a_gaussians_sigma_and_is_not_fooled_by_a_second_peak():
+    pts = torch.tensor([[30.0, 31.0], [20.0, 40.0], [33.3, 25.6]])
+    for sigma in (1.0, 2.5, 4.0):
+        h = gaussian_log_heatmaps(pts, 64, sigma)
+        assert entropy_width_px(h) == pytest.approx(sigma, rel=2e-3)  # the pixels' entropy is the density's
+        assert entropy_width_px(torch.stack([h, h])) == pytest.approx(entropy_width_px(h))  # several views
+    assert entropy_width_px(gaussian_log_heatmaps(pts, 64, 0.1)) == pytest.approx(
+        1 / math.sqrt(2 * math.pi * math.e), rel=1e-3)  # one pixel: the floor
+    two = torch.logsumexp(torch.stack([gaussian_log_heatmaps(torch.tensor([[20.0, 32.0]]), 64, 1.0),
+                                       gaussian_log_heatmaps(torch.tensor([[44.0, 32.0]]), 64, 1.0)]), 0)
+    two = two - math.log(2)  # two equal peaks 24 px apart: twice one peak's area, not a 12 px blur
+    assert entropy_width_px(two) == pytest.approx(math.sqrt(2), rel=2e-3)
+    assert heatmap_width_px(two) > 5
+    with pytest.raises(ValueError, match="log_heatmaps"):
+        entropy_width_px(torch.zeros(4, 8))
 
 
 def test_the_angle_between_cameras_and_subgroups():
