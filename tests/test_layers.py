@@ -42,12 +42,13 @@ LAYERS: list[tuple[str, ...]] = [
     ("kipode.multiview",),
     ("kipode.cases",),
     ("kipode.evaluate",),
-    # the same instances scored with 1 .. K views fused (multiview's fusion over evaluate's protocol)
+    ("kipode.methods",),
+    ("kipode.calibration",),
+    # the same instances scored with 1 .. K views fused (multiview's fusion over evaluate's protocol; the
+    # fused tau fitted by calibration's rule)
     ("kipode.multiview_eval",),
     # lesson 11's experiments on fused views (pairs of views, the next best view trial)
     ("kipode.multiview_lab",),
-    ("kipode.methods",),
-    ("kipode.calibration",),
     ("kipode.compare",),
     # one path from an evaluation's options to its numbers (the CLI, scripts and notebooks call it)
     ("kipode.pipeline",),
