@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from kipode.data.bop import BopDataset
-from kipode.data.synthetic import _make_image, bbox_of_mask, write_dataset
+from kipode.data.synthetic import _make_image, bbox_of_mask, dataset_objects, write_dataset
 from kipode.keypoints import farthest_point_sampling
 from kipode.objects import make_object
 from kipode.rendering import render
@@ -198,6 +198,19 @@ def test_writer_argument_errors(tmp_path):
         write_dataset(tmp_path, OBJS, n_images=1, objects_per_image=(0, 2), **SMALL)
     with pytest.raises(ValueError, match="obj_ids"):
         write_dataset(tmp_path, [OBJS[0], OBJS[0]], n_images=1, **SMALL)
+
+
+def test_both_writers_render_kipodes_five_objects_by_default_and_refuse_none_or_a_repeated_id(tmp_path):
+    from kipode.data.multiview_data import write_multiview_dataset
+    from kipode.objects import OBJECT_NAMES
+
+    assert [o.name for o in dataset_objects(None)] == list(OBJECT_NAMES)
+    for write in (lambda objs: write_dataset(tmp_path / "a", objs, n_images=1, **SMALL),
+                  lambda objs: write_multiview_dataset(tmp_path / "b", objs, scenes=1, views=2)):
+        with pytest.raises(ValueError, match="need at least one object"):
+            write([])
+        with pytest.raises(ValueError, match="obj_ids must be distinct"):
+            write([OBJS[0], OBJS[0]])
 
 
 @pytest.fixture

@@ -66,6 +66,7 @@ from kipode.data.synthetic import (
     BACKGROUNDS,
     DEPTH_SCALE,
     YCBV_K,
+    dataset_objects,
     write_annotated_image,
     write_models,
 )
@@ -253,12 +254,7 @@ def write_multiview_dataset(root, objects: Sequence[ObjectModel] | None = None, 
     """
     t_start = time.perf_counter()
     root = Path(root)
-    objects = default_objects() if objects is None else list(objects)
-    if not objects:
-        raise ValueError("objects: need at least one object")
-    ids = [o.obj_id for o in objects]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"objects: obj_ids must be distinct, got {ids}")
+    objects = dataset_objects(objects)
     for name, v in (("scenes", scenes), ("views", views)):
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
             raise ValueError(f"{name}: must be a positive int, got {v!r}")

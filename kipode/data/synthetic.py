@@ -53,8 +53,8 @@ from kipode.objects import OBJECT_NAMES, ObjectModel, default_objects
 from kipode.rendering import random_light, render_scene
 
 __all__ = ["YCBV_K", "write_dataset", "default_render_workers", "write_models", "write_annotated_image",
-           "random_background", "clutter_background", "photo_clutter_background", "random_rotation",
-           "bbox_of_mask", "DEPTH_SCALE", "POOL_MIN_IMAGES", "LAYOUTS", "BACKGROUNDS"]
+           "dataset_objects", "random_background", "clutter_background", "photo_clutter_background",
+           "random_rotation", "bbox_of_mask", "DEPTH_SCALE", "POOL_MIN_IMAGES", "LAYOUTS", "BACKGROUNDS"]
 
 # YCB-V's intrinsics (BOP's camera_uw.json), the default camera, 640 x 480.
 YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
@@ -226,6 +226,22 @@ def _bbox_of_projection(mesh: trimesh.Trimesh, R, t, K) -> list[int]:
     x0, y0 = int(np.ceil(u.min())), int(np.ceil(v.min()))
     x1, y1 = int(np.floor(u.max())), int(np.floor(v.max()))
     return [x0, y0, max(x1 - x0 + 1, 0), max(y1 - y0 + 1, 0)]
+
+
+def dataset_objects(objects: list[ObjectModel] | None) -> list[ObjectModel]:
+    """The objects a writer renders: ``objects`` as a list (default: kipode's five), at least one, with
+    distinct ``obj_id`` (a BOP dataset names each object by its id).
+
+    Raises:
+        ValueError: no object, or two with one ``obj_id``.
+    """
+    objects = default_objects() if objects is None else list(objects)
+    if not objects:
+        raise ValueError("objects: need at least one object")
+    ids = [o.obj_id for o in objects]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"objects: obj_ids must be distinct, got {ids}")
+    return objects
 
 
 def default_render_workers() -> int:
@@ -538,12 +554,7 @@ def write_dataset(root, objects: list[ObjectModel] | None = None, *, split: str 
     """
     t_start = time.perf_counter()
     root = Path(root)
-    objects = default_objects() if objects is None else list(objects)
-    if not objects:
-        raise ValueError("objects: need at least one object")
-    ids = [o.obj_id for o in objects]
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"objects: obj_ids must be distinct, got {ids}")
+    objects = dataset_objects(objects)
     if not isinstance(n_images, int | np.integer) or n_images < 0:
         raise ValueError(f"n_images: must be a non-negative int, got {n_images!r}")
     if image_format not in ("jpg", "png"):
