@@ -41,13 +41,16 @@ def load_reference_clock(path: str | os.PathLike | None = None) -> dict:
 
     Raises:
         FileNotFoundError: no file at ``path``, with the command that writes one.
-        ValueError: the file has no ``step_seconds`` table of positive numbers.
+        ValueError: the file is not JSON, or has no ``step_seconds`` table of positive numbers.
     """
     path = Path(path) if path is not None else reference_clock_path()
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no reference clock; write one on quiet cores with "
                                 f"`.venv/bin/python benchmarks/bench_training_methods.py --json {path}`")
-    clock = json.loads(path.read_text())
+    try:
+        clock = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
     table = clock.get("step_seconds") if isinstance(clock, dict) else None
     if not isinstance(table, dict) or not table or not all(
             isinstance(v, (int, float)) and v > 0 for v in table.values()):

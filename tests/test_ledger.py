@@ -54,6 +54,9 @@ def test_the_reference_clock_refuses_what_it_did_not_time(tmp_path):
         load_reference_clock(tmp_path / "missing.json")
     with pytest.raises(ValueError, match="step_seconds"):
         _clock(tmp_path, {"kipode": -1.0})
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json: not valid JSON"):
+        load_reference_clock(tmp_path / "bad.json")
 
 
 def test_the_committed_reference_clock_loads_and_times_every_shipped_network():
