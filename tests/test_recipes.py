@@ -185,9 +185,9 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
     s, s3 = lmo.stages[0].options, lmo.stages[1].options
     assert (s["epochs"], s["lr"], s["precision"], s["init_backbone"], s["cutout"]) == (
         2, 2e-3, "bf16", "{repo}/data/models/default.pt", 0.5)
-    # lmo3 continues from lmo2 on the same renders: 2 x 2 epochs, issue 29's >= 20 000 steps of 32 crops
+    # lmo3 continues from lmo2 on the same renders: one more epoch at a quarter of lmo2's peak rate
     assert (s3["init"], s3["dataset"], s3["epochs"], s3["lr"], s3["cutout"]) == (
-        "lmo2", s["dataset"], 2, 1e-3, 0.5)
+        "lmo2", s["dataset"], 1, 5e-4, 0.5)
     # at least 30 000 renders and validation on >= 100 render crops (issue 29)
     assert lmo.renders[0]["images"] >= 30000 and s["val_images_per_object"] * 8 >= 100
     assert (RECIPES_DIR.parent / "data" / "models" / "default.pt").is_file()
