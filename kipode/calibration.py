@@ -64,6 +64,7 @@ __all__ = [
     "level_key",
     "TauFit",
     "default_taus",
+    "tau_grid",
     "fit_tau",
 ]
 
@@ -152,6 +153,25 @@ def default_taus(n_keypoints: int, per_octave: int = 3) -> tuple[float, ...]:
     return tuple(float(n_keypoints) ** (k / steps) for k in range(steps + 1))
 
 
+def tau_grid(taus: Sequence[float]) -> list[float]:
+    """A grid of taus to score, checked: each a positive number, duplicates dropped, ascending.
+
+    Raises:
+        ValueError: naming ``taus`` (empty, or not positive numbers).
+
+    Example:
+        >>> tau_grid([8, 4, 8.0])
+        [4.0, 8.0]
+    """
+    try:
+        grid = sorted({Tau(float(t)).tau for t in taus})
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"taus: expected positive numbers, got {taus!r} ({err})") from err
+    if not grid:
+        raise ValueError("taus: empty; give the grid of taus to score")
+    return grid
+
+
 def fit_tau(cases, *, taus: Sequence[float] | None = None, recursion: int = 2,
             levels: Sequence[float] = DEFAULT_LEVELS, seed: int = 0, true_position: bool = False,
             translation_steps: int = 11, progress: bool = False) -> TauFit:
@@ -183,12 +203,7 @@ def fit_tau(cases, *, taus: Sequence[float] | None = None, recursion: int = 2,
     lv = check_levels(levels)
     if taus is None:
         taus = default_taus(max(int(c.log_heatmaps.shape[0]) for c in cases))
-    try:
-        grid = sorted({Tau(float(t)).tau for t in taus})
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"taus: expected positive numbers, got {taus!r} ({err})") from err
-    if not grid:
-        raise ValueError("taus: empty")
+    grid = tau_grid(taus)
     lls, covs = [], []
     for tau in grid:
         res = evaluate_cases(cases, recursion=recursion, approx=Tau(tau), levels=lv, seed=seed,

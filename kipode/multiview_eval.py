@@ -37,7 +37,7 @@ import torch
 from tqdm.auto import tqdm
 
 from kipode.approximations import Approximation, Tau, parse_approximation
-from kipode.calibration import TauFit
+from kipode.calibration import TauFit, tau_grid
 from kipode.cases import make_cases
 from kipode.data.crops import CropDataset
 from kipode.data.multiview_data import group_records, scene_cameras
@@ -451,12 +451,7 @@ def fit_fused_tau(groups: Sequence[ViewGroup], views: int | None = None, *, taus
     Raises:
         ValueError: naming ``taus`` (empty, or not positive numbers), or as :func:`evaluate_views`.
     """
-    try:
-        grid_taus = sorted({Tau(float(t)).tau for t in taus})
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"taus: expected positive numbers, got {taus!r} ({err})") from err
-    if not grid_taus:
-        raise ValueError("taus: empty; give the grid of taus to score")
+    grid_taus = tau_grid(taus)
     grid.setdefault("progress", False)
     lv = check_levels(levels)
     scored = [evaluate_views(groups, views, recursion=recursion, approx=Tau(t), levels=lv, seed=seed, **grid)
