@@ -180,14 +180,17 @@ def test_the_shipped_recipes_are_the_recorded_procedures():
         assert (opts["batch_size"], opts["crop_size"], opts["width"], opts["seed"], opts["precision"],
                 opts["val_images_per_object"], opts["val_recursion"]) == (32, 64, 0.5, 0, "bf16", 6, 2)
     lmo = load_recipe("lmo")
-    assert [s.name for s in lmo.stages] == ["lmo2", "lmo3"]
+    assert [s.name for s in lmo.stages] == ["lmo2", "lmo3", "lmo4"]
     assert [r["split"] for r in lmo.renders] == ["train", "val"]
-    s, s3 = lmo.stages[0].options, lmo.stages[1].options
+    s, s3, s4 = (st.options for st in lmo.stages)
     assert (s["epochs"], s["lr"], s["precision"], s["init_backbone"], s["cutout"]) == (
         2, 2e-3, "bf16", "{repo}/data/models/default.pt", 0.5)
     # lmo3 continues from lmo2 on the same renders: one more epoch at a quarter of lmo2's peak rate
     assert (s3["init"], s3["dataset"], s3["epochs"], s3["lr"], s3["cutout"]) == (
         "lmo2", s["dataset"], 1, 5e-4, 0.5)
+    # lmo4 continues from lmo3 for 6 500 steps at half lmo2's peak rate, its cosine over those steps
+    assert (s4["init"], s4["dataset"], s4["max_steps"], s4["lr"], s4["cutout"]) == (
+        "lmo3", s["dataset"], 6500, 1e-3, 0.5)
     # at least 30 000 renders and validation on >= 100 render crops (issue 29)
     assert lmo.renders[0]["images"] >= 30000 and s["val_images_per_object"] * 8 >= 100
     assert (RECIPES_DIR.parent / "data" / "models" / "default.pt").is_file()
