@@ -53,6 +53,13 @@ candidate's image is not needed. The model's limits, by design: the translation 
 ``world_t``, and the predicted heatmaps are unimodal (a camera from which the object looks
 symmetric is predicted to resolve the symmetry; pass heatmaps that know better to
 :func:`fused_rotation_distribution` to check a particular view).
+
+One width for every keypoint and every candidate predicts every side of the object as well seen as
+the first view's side. A network sees some sides better than others (a keypoint behind the object's
+own bulk gets a wide, guessed heatmap), so the width can depend on the keypoint and on where the
+candidate looks from: a :class:`ViewpointWidths` (fitted on views of known pose,
+:func:`kipode.multiview_lab.fit_viewpoint_widths`) gives each keypoint of each drawn pose the width the
+network's heatmaps had from nearby directions.
 """
 
 from __future__ import annotations
@@ -90,6 +97,8 @@ __all__ = [
     "fused_position",
     "camera_poses_from_object",
     "views_from_bop_poses",
+    "viewing_directions",
+    "ViewpointWidths",
     "expected_information_gain",
     "information_gains",
     "choose_next_view",
@@ -687,6 +696,95 @@ def views_from_bop_poses(log_heatmaps, K, cam_R_obj, cam_t_obj, *, approx=None, 
 # --------------------------------------------------------------------------- the next best view
 
 
+def viewing_directions(cam_R_obj, cam_t_obj) -> torch.Tensor:
+    """Where a camera looks at an object from, in the object's frame: ``-cam_R_obj^T cam_t_obj``, unit.
+
+    The camera's centre is ``x_obj = -R^T t`` in the object's frame; its direction is the side of the
+    object the camera sees (pointing from the object's origin towards the camera).
+
+    Args:
+        cam_R_obj: ``(*, 3, 3)`` rotations.
+        cam_t_obj: ``(*, 3)`` translations, metres (not zero: the camera is not at the object's origin).
+
+    Returns:
+        ``(*, 3)`` unit vectors, in the dtype of the inputs.
+
+    Example:
+        >>> viewing_directions(torch.eye(3), torch.tensor([0.0, 0.0, 0.5])).tolist()
+        [-0.0, -0.0, -1.0]
+    """
+    R = as_tensor(cam_R_obj, "cam_R_obj")
+    t = as_tensor(cam_t_obj, "cam_t_obj")
+    check_shape(R, ("*", 3, 3), "cam_R_obj")
+    check_shape(t, ("*", 3), "cam_t_obj")
+    centre = -(R.transpose(-1, -2) @ t[..., None])[..., 0]  # (*, 3): the camera in the object's frame
+    norm = centre.norm(dim=-1, keepdim=True)
+    if not bool((norm > 0).all()):
+        raise ValueError("cam_t_obj: a camera at the object's origin has no viewing direction")
+    return centre / norm
+
+
+@dataclass(frozen=True)
+class ViewpointWidths:
+    """A heatmap model for the next best view whose width depends on the keypoint and the viewpoint.
+
+    From ``J`` views of known pose, each keypoint's heatmap width ``w_jn`` (pixels) and the direction
+    ``d_j`` the view looked from (:func:`viewing_directions`, the object's frame). A candidate looking
+    from ``d`` gets, for keypoint ``n``, ``exp(sum_j a_j(d) ln w_jn)`` with ``a_j = softmax_j(kappa d .
+    d_j)``: a von Mises-Fisher weighted mean of the nearby views' log-widths (of their entropies, for
+    entropy widths: ``ln w`` is affine in a Gaussian's entropy). ``kappa`` sets how near: weights
+    fall to ``1/e`` about ``acos(1 - 1/kappa)`` away (41 degrees for 4).
+
+    Attributes:
+        directions: ``(J, 3)`` unit vectors, the object's frame (normalised on construction).
+        widths: ``(J, N)`` pixels, > 0.
+        kappa: the kernel's concentration, > 0.
+
+    Example:
+        >>> up_down = torch.tensor([[0.0, 0, 1], [0, 0, -1]])
+        >>> m = ViewpointWidths(up_down, torch.tensor([[1.0, 2], [4, 8]]), kappa=20.0)
+        >>> [[round(x, 3) for x in row] for row in m(torch.tensor([[0.0, 0, 1], [1, 0, 0]])).tolist()]
+        [[1.0, 2.0], [2.0, 4.0]]
+    """
+
+    directions: torch.Tensor
+    widths: torch.Tensor
+    kappa: float = 4.0
+
+    def __post_init__(self):
+        d = as_tensor(self.directions, "directions")
+        w = as_tensor(self.widths, "widths")
+        if not d.is_floating_point():
+            d = d.to(torch.get_default_dtype())
+        check_shape(d, (None, 3), "directions")
+        check_shape(w, (d.shape[0], None), "widths")
+        check_finite(d, "directions")
+        if not w.is_floating_point() or not bool(torch.isfinite(w).all()) or not bool((w > 0).all()):
+            raise ValueError("widths: must be finite positive pixels")
+        norm = d.norm(dim=-1, keepdim=True)
+        if not bool((norm > 0).all()):
+            raise ValueError("directions: a zero vector has no direction")
+        k = self.kappa
+        if isinstance(k, bool) or not isinstance(k, (int, float)) or not k > 0 or k == float("inf"):
+            raise ValueError(f"kappa: must be a finite positive number, got {k!r}")
+        object.__setattr__(self, "directions", d / norm)
+        object.__setattr__(self, "widths", w.to(d.dtype))
+
+    @property
+    def n_keypoints(self) -> int:
+        """``N``."""
+        return int(self.widths.shape[1])
+
+    def __call__(self, directions) -> torch.Tensor:
+        """The widths from ``directions`` ``(*, 3)`` (any length, the object's frame): ``(*, N)`` pixels."""
+        d = as_tensor(directions, "directions")
+        check_shape(d, ("*", 3), "directions")
+        d = d.to(self.directions.dtype)
+        d = d / d.norm(dim=-1, keepdim=True).clamp(min=torch.finfo(d.dtype).tiny)
+        a = torch.softmax(self.kappa * d @ self.directions.T, dim=-1)  # (*, J)
+        return (a @ self.widths.log()).exp()  # (*, N)
+
+
 def _check_belief(fused) -> RotationDistribution:
     if not isinstance(fused, RotationDistribution):
         raise ValueError("fused: expected a kipode.distribution.RotationDistribution, got "
@@ -714,6 +812,8 @@ def _gain(fused, kp, world_R_samples, world_t, K, cam_R_world, cam_t_world, sigm
     except ValueError as err:
         raise ValueError(f"{where}cam_R_world, {where}cam_t_world: the object is not in front of this "
                          f"camera ({err})") from err
+    if isinstance(sigma_px, ViewpointWidths):  # each drawn pose's keypoints as wide as from its viewpoint
+        sigma_px = sigma_px(viewing_directions(cam_R_world @ world_R_samples, cam_t.expand(len(uv), 3)))
     heatmaps = gaussian_log_heatmaps(uv, size, sigma_px)  # (S, N, r, r): the predicted network output
     cells = cam_R_world @ fused.grid.to(dtype)  # (M, 3, 3): every cell as the candidate sees it
     log_prior = torch.log(fused.mass.to(torch.float64))  # (M,); -inf: no mass
@@ -742,15 +842,20 @@ def _nbv_inputs(fused, keypoints, world_t, sigma_px, size):
     check_shape(kp, (None, 3), "keypoints")
     check_finite(kp, "keypoints")
     t = _vector3(world_t, "world_t").to(kp.dtype)
-    check_sigma(sigma_px, zero=False)
+    if isinstance(sigma_px, ViewpointWidths):
+        if sigma_px.n_keypoints != kp.shape[0]:
+            raise ValueError(f"sigma_px: the ViewpointWidths has widths of {sigma_px.n_keypoints} keypoints, "
+                             f"keypoints has {kp.shape[0]}")
+    else:
+        check_sigma(sigma_px, zero=False)
     if not is_positive_int(size) or size < 2:
         raise ValueError(f"size: must be an int >= 2 (the candidate crop's side, pixels), got {size!r}")
     return fused, kp, t
 
 
 def expected_information_gain(fused, keypoints, candidate_K, candidate_cam_R_world, candidate_cam_t_world,
-                              world_t, sigma_px: float = 1.0, size: int = 64, samples: int = 64,
-                              approx: Approximation = COUPLED, *, interpolation="bilinear",
+                              world_t, sigma_px: float | ViewpointWidths = 1.0, size: int = 64,
+                              samples: int = 64, approx: Approximation = COUPLED, *, interpolation="bilinear",
                               generator: torch.Generator | None = None) -> torch.Tensor:
     """The expected information a candidate camera's view would add to the fused rotation distribution.
 
@@ -771,7 +876,9 @@ def expected_information_gain(fused, keypoints, candidate_K, candidate_cam_R_wor
         candidate_cam_R_world: ``(3, 3)`` the candidate camera's rotation (``x_cam = R x_world + t``).
         candidate_cam_t_world: ``(3,)`` its translation, metres.
         world_t: ``(3,)`` the object's position in the world, metres.
-        sigma_px: the heatmap model's width, pixels (the network's: 1 px targets, wider when trained).
+        sigma_px: the heatmap model's width, pixels (the network's: 1 px targets, wider when trained),
+            or a :class:`ViewpointWidths`: each keypoint as wide as the network's heatmaps were from
+            the drawn pose's viewpoint.
         size: the candidate crop's side ``r``, pixels.
         samples: rotations drawn from ``fused``.
         approx: how the candidate's heatmaps are combined (default Eq. 6, as the fusion would).
@@ -788,9 +895,9 @@ def expected_information_gain(fused, keypoints, candidate_K, candidate_cam_R_wor
     return _gain(fused, kp, draws, t, K, R, tc, sigma_px, size, approx, interpolation, "candidate_")
 
 
-def information_gains(fused, keypoints, candidates, world_t, sigma_px: float = 1.0, size: int = 64,
-                      samples: int = 64, approx: Approximation = COUPLED, *, interpolation="bilinear",
-                      generator: torch.Generator | None = None) -> torch.Tensor:
+def information_gains(fused, keypoints, candidates, world_t, sigma_px: float | ViewpointWidths = 1.0,
+                      size: int = 64, samples: int = 64, approx: Approximation = COUPLED, *,
+                      interpolation="bilinear", generator: torch.Generator | None = None) -> torch.Tensor:
     """:func:`expected_information_gain` of each candidate camera, on one set of draws (paired).
 
     Args:
@@ -819,9 +926,9 @@ def information_gains(fused, keypoints, candidates, world_t, sigma_px: float = 1
                               f"candidates[{c}].") for c, (K, R, tc) in enumerate(cams)])
 
 
-def choose_next_view(fused, keypoints, candidates, world_t, sigma_px: float = 1.0, size: int = 64,
-                     samples: int = 64, approx: Approximation = COUPLED, *, interpolation="bilinear",
-                     generator: torch.Generator | None = None) -> int:
+def choose_next_view(fused, keypoints, candidates, world_t, sigma_px: float | ViewpointWidths = 1.0,
+                     size: int = 64, samples: int = 64, approx: Approximation = COUPLED, *,
+                     interpolation="bilinear", generator: torch.Generator | None = None) -> int:
     """The index of the candidate camera of largest :func:`information_gains` (the next best view).
 
     Args:

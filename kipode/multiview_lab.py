@@ -23,7 +23,7 @@ their mean, the best choice in hindsight their maximum.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -31,10 +31,11 @@ import torch
 from kipode.approximations import Approximation, parse_approximation
 from kipode.evaluate import DENSE_MAX_RECURSION
 from kipode.likelihood import COUPLED
-from kipode.multiview import information_gains
+from kipode.multiview import ViewpointWidths, information_gains, viewing_directions
 from kipode.multiview_eval import ViewGroup, fused_distribution_for
 
-__all__ = ["heatmap_width_px", "entropy_width_px", "camera_angle_deg", "subgroup", "view_pairs",
+__all__ = ["heatmap_width_px", "keypoint_entropy_widths", "entropy_width_px", "fit_viewpoint_widths",
+           "camera_angle_deg", "subgroup", "view_pairs",
            "NextViewTrial", "next_view_trial"]
 
 
@@ -74,6 +75,33 @@ def heatmap_width_px(log_heatmaps) -> float:
     return float(((var[0] + var[1]) / 2).clamp(min=0).sqrt().median())
 
 
+def keypoint_entropy_widths(log_heatmaps) -> torch.Tensor:
+    """Each channel's entropy width: the Gaussian as uncertain as it, ``sqrt(exp(H) / (2 pi e))`` pixels.
+
+    The per-keypoint widths of :func:`entropy_width_px` (which takes their median).
+
+    Args:
+        log_heatmaps: ``(*, N, r, r)`` log-softmax heatmaps ``[..., i, v, u]``.
+
+    Returns:
+        ``(*, N)`` float64 widths, pixels (no less than about 0.24: see :func:`entropy_width_px`).
+
+    Example:
+        >>> from kipode.data.crops import gaussian_log_heatmaps
+        >>> uv = torch.tensor([[20.0, 30.0], [32.0, 32.0]])
+        >>> h = gaussian_log_heatmaps(uv, 64, torch.tensor([1.0, 3.0]))
+        >>> [round(w, 3) for w in keypoint_entropy_widths(h).tolist()]
+        [1.0, 3.0]
+    """
+    h = torch.as_tensor(log_heatmaps)
+    if h.dim() < 3 or h.shape[-1] != h.shape[-2] or not h.is_floating_point():
+        raise ValueError(f"log_heatmaps: expected floating (*, N, r, r), got {tuple(h.shape)} {h.dtype}")
+    logp = h.to(torch.float64).flatten(-2)  # (*, N, r r)
+    # 0 log 0 = 0: a pixel of no mass adds nothing (exp(-inf) * -inf would be nan)
+    H = -torch.where(torch.isfinite(logp), logp.exp() * logp, torch.zeros_like(logp)).sum(-1)  # (*, N)
+    return (H.exp() / (2 * math.pi * math.e)).sqrt()
+
+
 def entropy_width_px(log_heatmaps) -> float:
     """The width of the Gaussian as uncertain as the heatmaps, ``sqrt(exp(H) / (2 pi e))`` pixels (a median).
 
@@ -102,11 +130,34 @@ def entropy_width_px(log_heatmaps) -> float:
     if h.dim() not in (3, 4) or h.shape[-1] != h.shape[-2] or not h.is_floating_point():
         raise ValueError(f"log_heatmaps: expected floating (N, r, r) or (V, N, r, r), got "
                          f"{tuple(h.shape)} {h.dtype}")
-    logp = h.to(torch.float64).reshape(-1, h.shape[-2] * h.shape[-1])  # (V N, r r)
-    # 0 log 0 = 0: a pixel of no mass adds nothing (exp(-inf) * -inf would be nan)
-    H = -torch.where(torch.isfinite(logp), logp.exp() * logp, torch.zeros_like(logp)).sum(-1)  # (V N,)
-    sigma = (H.exp() / (2 * math.pi * math.e)).sqrt()
-    return float(sigma.median())
+    return float(keypoint_entropy_widths(h).median())
+
+
+def fit_viewpoint_widths(groups: Sequence[ViewGroup], kappa: float = 4.0) -> dict[str, ViewpointWidths]:
+    """Each object's :class:`kipode.multiview.ViewpointWidths`: how wide a network's heatmaps are, from where.
+
+    Every view of every group gives one sample: the direction it looked from (the truth's
+    :func:`kipode.multiview.viewing_directions`) and each keypoint's entropy width
+    (:func:`keypoint_entropy_widths`). Fit it on views of a seed kept for choices (never the test
+    seed the next best view is scored on): it reads the true poses.
+
+    Args:
+        groups: :class:`kipode.multiview_eval.ViewGroup` made with the network whose heatmaps the next
+            best view will predict.
+        kappa: the kernel's concentration (:class:`kipode.multiview.ViewpointWidths`).
+
+    Returns:
+        ``{object name: ViewpointWidths}``.
+    """
+    if not isinstance(groups, Sequence) or not len(groups):
+        raise ValueError("groups: expected a non-empty sequence of ViewGroup")
+    samples: dict[str, tuple[list, list]] = {}
+    for g in map(_check_group, groups):
+        dirs, widths = samples.setdefault(g.name, ([], []))
+        for case in g.cases:
+            dirs.append(viewing_directions(case.R.to(torch.float64), case.t.to(torch.float64)))
+            widths.append(keypoint_entropy_widths(case.log_heatmaps))
+    return {name: ViewpointWidths(torch.stack(d), torch.stack(w), kappa) for name, (d, w) in samples.items()}
 
 
 def camera_angle_deg(group: ViewGroup, a: int = 0, b: int = 1) -> float:
@@ -197,7 +248,8 @@ class NextViewTrial:
 
 
 def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation = COUPLED, *,
-                    sigma_px: float | None = None, samples: int = 32,
+                    sigma_px: float | ViewpointWidths | Mapping[str, ViewpointWidths] | None = None,
+                    samples: int = 32,
                     generator: torch.Generator | None = None, translation_steps: int = 11,
                     depth_steps: int = 1, dense_max: int = DENSE_MAX_RECURSION,
                     relocate: bool = False) -> NextViewTrial:
@@ -209,7 +261,9 @@ def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation 
         recursion: HEALPix level of the belief and of the fused distributions.
         approx: every view's approximation, in the belief, the gains and the fusion.
         sigma_px: the heatmap model's width of the gains, pixels (``None``: the Gaussian as uncertain
-            as the first view's heatmaps, :func:`entropy_width_px`).
+            as the first view's heatmaps, :func:`entropy_width_px`), a
+            :class:`kipode.multiview.ViewpointWidths`, or one per object name (those of
+            :func:`fit_viewpoint_widths`; the group's is taken).
         samples: rotations drawn from the belief for the gains.
         generator: for the draws.
         translation_steps, depth_steps, dense_max, relocate: the fused distributions' grid
@@ -227,6 +281,11 @@ def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation 
     belief = fused_distribution_for(group, 1, recursion, approx, **grid)
     views = group.views()
     first = group.cases[0]
+    if isinstance(sigma_px, Mapping):
+        if group.name not in sigma_px:
+            raise ValueError(f"sigma_px: has widths of {sorted(sigma_px)}, not of the group's object "
+                             f"{group.name!r}")
+        sigma_px = sigma_px[group.name]
     sigma_px = entropy_width_px(first.log_heatmaps) if sigma_px is None else sigma_px
     gains = information_gains(belief, first.keypoints, views[1:], group.prior_position(1), sigma_px=sigma_px,
                               size=first.log_heatmaps.shape[-1], samples=samples, approx=approx,

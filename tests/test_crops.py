@@ -250,6 +250,24 @@ def test_one_hot_and_sigma_errors_name_the_argument():
         gaussian_log_heatmaps(torch.zeros(4, 2), 8, sigma=0)  # a one-hot has no finite log
 
 
+def test_per_point_widths_give_each_point_its_own_gaussian():
+    pts = torch.tensor([[[20.0, 30.0], [40.5, 12.0]], [[31.0, 31.0], [5.0, 60.0]]], dtype=torch.float64)
+    sig = torch.tensor([[1.0, 2.5], [0.7, 4.0]], dtype=torch.float64)  # (S, N): one width per point
+    h = gaussian_log_heatmaps(pts, 64, sig)
+    for s in range(2):
+        for n in range(2):
+            assert torch.allclose(h[s, n], gaussian_log_heatmaps(pts[s, n], 64, float(sig[s, n])), atol=1e-12)
+    # a width per keypoint, shared by every leading index (broadcasting)
+    shared = gaussian_log_heatmaps(pts, 64, sig[0])
+    assert torch.allclose(shared, gaussian_log_heatmaps(pts, 64, sig[:1].expand(2, 2)))
+    bads = ((torch.tensor([[1.0, 0.0]]), "finite positive"), (torch.tensor([1.0, float("nan")]), "finite"),
+            (torch.ones(3), "do not broadcast"), (torch.ones(2, 2, 2), "broadcast"),
+            (torch.ones(2, 2, dtype=torch.long), "finite positive"))
+    for bad, match in bads:
+        with pytest.raises(ValueError, match=f"sigma: .*{match}"):
+            gaussian_log_heatmaps(pts, 64, bad)
+
+
 def test_target_entropy_of_one_hot_targets_is_zero():
     assert target_entropy(0, 16) == 0.0 and target_entropy(0.0) == 0.0
     h = gaussian_heatmaps(torch.from_numpy(np.random.default_rng(4).uniform(3, 12, (50, 2))), 16, sigma=0)

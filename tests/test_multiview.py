@@ -16,6 +16,7 @@ from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rota
 from kipode.likelihood import pose_log_likelihood, translation_grid
 from kipode.multiview import (
     View,
+    ViewpointWidths,
     camera_poses_from_object,
     choose_next_view,
     expected_information_gain,
@@ -27,6 +28,7 @@ from kipode.multiview import (
     pose_in_camera,
     pose_in_world,
     refined_fused_rotation_distribution,
+    viewing_directions,
     views_from_bop_poses,
     world_translation_grid,
 )
@@ -377,6 +379,61 @@ def test_a_view_from_the_side_gains_more_than_the_same_view_again():
     # heatmaps far wider than the belief tell nothing
     blurred = information_gains(belief, kp, candidates, T_OBJ, sigma_px=50.0, samples=32, generator=GEN(0))
     assert bool((blurred >= 0).all()) and float(blurred.max()) < 0.01
+
+
+def test_viewing_directions_point_from_the_object_to_the_camera(scene):
+    _, R0 = scene
+    for deg in (0.0, 70.0, 200.0):
+        cam_R_world, cam_t_world = orbit(deg)
+        centre = -cam_R_world.T @ cam_t_world
+        got = viewing_directions(cam_R_world @ R0, cam_R_world @ T_OBJ + cam_t_world)
+        torch.testing.assert_close(got, R0.T @ (centre - T_OBJ) / 0.5, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="cam_t_obj: a camera at the object's origin"):
+        viewing_directions(EYE, ORIGIN)
+
+
+AXES = torch.cat([EYE, -EYE]).to(F64)  # (6, 3): x, y, z, -x, -y, -z
+
+
+def test_viewpoint_widths_interpolate_log_widths_between_the_views():
+    widths = torch.tensor([[1.0, 2.0]] * 3 + [[4.0, 8.0]] * 3, dtype=F64)  # +axes 1 px / 2 px, -axes 4 / 8
+    m = ViewpointWidths(AXES * 3.0, widths, kappa=30.0)  # directions are normalised
+    torch.testing.assert_close(m(AXES), widths, atol=1e-9, rtol=0)  # at a view: its widths
+    between = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=F64)  # halfway between +x and -x ...
+    m2 = ViewpointWidths(between, widths[[0, 3]], kappa=4.0)
+    torch.testing.assert_close(m2(torch.tensor([[0.0, 1.0, 0.0]], dtype=F64)),
+                               torch.tensor([[2.0, 4.0]], dtype=F64))  # ... the geometric mean of the two
+    flat = ViewpointWidths(AXES, torch.full((6, 5), 2.5, dtype=F64))
+    torch.testing.assert_close(flat(torch.randn(7, 3, dtype=F64, generator=GEN(0))), torch.full((7, 5), 2.5,
+                                                                                                  dtype=F64))
+    for kw, match in ((dict(directions=AXES, widths=torch.zeros(6, 2)), "widths: must be finite positive"),
+                      (dict(directions=AXES, widths=torch.ones(5, 2)), "widths"),
+                      (dict(directions=torch.zeros(6, 3), widths=torch.ones(6, 2)), "directions: a zero"),
+                      (dict(directions=AXES, widths=torch.ones(6, 2), kappa=0), "kappa")):
+        with pytest.raises(ValueError, match=match):
+            ViewpointWidths(**kw)
+
+
+def test_a_side_the_network_sees_badly_gains_less():
+    """A ViewpointWidths of one width everywhere is that width; a side whose heatmaps are 50 px wide tells
+    nothing, the other candidates keep their gains."""
+    kp = _disc()
+    h = oracle_log_heatmaps(project(transform_points(EYE, T_OBJ, kp), K_CROP), 64, 1.5)
+    belief = fused_rotation_distribution([View(h, K_CROP, EYE, ORIGIN)], kp, T_OBJ, **SMALL)
+    candidates = [(K_CROP, *orbit(deg)) for deg in (0.0, 90.0)]  # seen from -z (the first view) and +x
+    kw = dict(samples=32)
+    plain = information_gains(belief, kp, candidates, T_OBJ, sigma_px=1.5, generator=GEN(0), **kw)
+    flat = ViewpointWidths(AXES, torch.full((6, len(kp)), 1.5, dtype=F64))
+    same = information_gains(belief, kp, candidates, T_OBJ, sigma_px=flat, generator=GEN(0), **kw)
+    torch.testing.assert_close(same, plain, atol=1e-9, rtol=0)
+    side = ViewpointWidths(AXES, torch.tensor([50.0] + [1.5] * 5, dtype=F64)[:, None].expand(6, len(kp)),
+                           kappa=30.0)  # from +x every heatmap is a blur
+    seen = information_gains(belief, kp, candidates, T_OBJ, sigma_px=side, generator=GEN(0), **kw)
+    assert float(seen[1]) < 0.05 < float(plain[1])
+    assert float(seen[0]) == pytest.approx(float(plain[0]), abs=1e-3)
+    with pytest.raises(ValueError, match="sigma_px: the ViewpointWidths has widths of 3 keypoints"):
+        information_gains(belief, kp, candidates, T_OBJ, sigma_px=ViewpointWidths(AXES, torch.ones(6, 3)),
+                          **kw)
 
 
 def test_a_certain_belief_gains_nothing_and_an_ambiguous_one_about_log_2(scene):

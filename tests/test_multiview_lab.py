@@ -11,11 +11,14 @@ from kipode import so3
 from kipode.camera import project, transform_points
 from kipode.data.crops import gaussian_log_heatmaps
 from kipode.metrics import EvalCase
+from kipode.multiview import ViewpointWidths
 from kipode.multiview_eval import ViewGroup, fused_distribution_for
 from kipode.multiview_lab import (
     camera_angle_deg,
     entropy_width_px,
+    fit_viewpoint_widths,
     heatmap_width_px,
+    keypoint_entropy_widths,
     next_view_trial,
     subgroup,
     view_pairs,
@@ -116,3 +119,33 @@ def test_next_view_trial_scores_every_candidate_as_the_fusion_would():
         next_view_trial(subgroup(g, (0,)), **kw)
     with pytest.raises(ValueError, match="group: expected a kipode.multiview_eval.ViewGroup"):
         next_view_trial("g", **kw)
+
+
+def test_viewpoint_widths_fitted_on_ideal_views_read_their_sigma_from_where_they_looked():
+    g = oracle_group(sigma=1.5)
+    fitted = fit_viewpoint_widths([g, oracle_group(seed=4, sigma=1.5)], kappa=6.0)
+    assert set(fitted) == {"obj"}
+    m = fitted["obj"]
+    n = len(g.cases[0].keypoints)
+    assert m.directions.shape == (8, 3) and m.widths.shape == (8, n) and m.kappa == 6.0
+    torch.testing.assert_close(m.widths, torch.full_like(m.widths, 1.5), atol=2e-3, rtol=0)
+    centre = -g.cam_R_world[1].T @ g.cam_t_world[1]  # view 1's camera, in the world
+    world_R = g.cam_R_world[0].T @ g.cases[0].R.to(F64)
+    torch.testing.assert_close(m.directions[1], world_R.T @ (centre - T_OBJ) / 0.5, atol=1e-6, rtol=0)
+    h = g.cases[0].log_heatmaps
+    assert keypoint_entropy_widths(h).shape == (h.shape[0],)
+    assert entropy_width_px(h) == pytest.approx(float(keypoint_entropy_widths(h).median()))
+    with pytest.raises(ValueError, match="groups: expected a non-empty"):
+        fit_viewpoint_widths([])
+
+
+def test_next_view_trial_takes_the_groups_viewpoint_widths():
+    g = oracle_group(sigma=1.5)
+    kw = dict(recursion=1, translation_steps=3, samples=8)
+    n = len(g.cases[0].keypoints)
+    flat = ViewpointWidths(torch.cat([torch.eye(3), -torch.eye(3)]), torch.full((6, n), 1.5))
+    by_name = next_view_trial(g, sigma_px={"obj": flat}, generator=GEN(0), **kw)
+    plain = next_view_trial(g, sigma_px=1.5, generator=GEN(0), **kw)
+    torch.testing.assert_close(by_name.gains, plain.gains, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="sigma_px: has widths of \\['cup'\\], not of the group's object"):
+        next_view_trial(g, sigma_px={"cup": flat}, **kw)

@@ -86,7 +86,22 @@ def _gaussian_log_weights_1d(x: torch.Tensor, grid: torch.Tensor, sigma: float) 
     return torch.log_softmax(-((grid - x) ** 2) / (2 * sigma**2), dim=-1)
 
 
-def gaussian_log_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Tensor:
+def _check_sigmas(sigma: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Per-point widths ``sigma`` as ``(*, 1)`` beside ``points`` ``(*, 2)``: finite, > 0, broadcastable."""
+    if not sigma.is_floating_point() or not bool(torch.isfinite(sigma).all()) or not bool((sigma > 0).all()):
+        raise ValueError("sigma: a tensor of widths must hold finite positive pixels, got "
+                         f"{sigma.dtype} with min {float(sigma.min()) if sigma.numel() else 'none'}")
+    try:
+        shape = torch.broadcast_shapes(sigma.shape, points.shape[:-1])
+    except RuntimeError:
+        shape = None
+    if shape != points.shape[:-1]:
+        raise ValueError(f"sigma: widths of shape {tuple(sigma.shape)} do not broadcast to the points' "
+                         f"{tuple(points.shape[:-1])}")
+    return sigma.to(points.dtype)[..., None]
+
+
+def gaussian_log_heatmaps(points_2d, size: int, sigma: float | torch.Tensor = 1.0) -> torch.Tensor:
     """Log of Gaussian heatmaps at 2-D points, each a log-softmax over a ``size x size`` grid.
 
     The one Gaussian heatmap of kipode: the training targets (:func:`gaussian_heatmaps`) and the
@@ -99,7 +114,9 @@ def gaussian_log_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Ten
         points_2d: ``(*, 2)`` pixel coordinates ``(u, v)``, pixel centres at integers (typically
             ``(*, N, 2)`` for N keypoints).
         size: the side ``r`` of the heatmaps, pixels.
-        sigma: the Gaussian's standard deviation, pixels.
+        sigma: the Gaussian's standard deviation, pixels: one number, or a floating tensor of one
+            width per point, broadcastable to ``points_2d``'s ``(*)`` (a heatmap model whose width
+            changes from keypoint to keypoint).
 
     Returns:
         ``(*, r, r)`` log-heatmaps, ``[..., v, u]``, in the dtype of ``points_2d`` (float32 for
@@ -112,7 +129,10 @@ def gaussian_log_heatmaps(points_2d, size: int, sigma: float = 1.0) -> torch.Ten
     """
     pts = _points_2d(points_2d)
     _check_size(size)
-    check_sigma(sigma, zero=False)
+    if isinstance(sigma, torch.Tensor):
+        sigma = _check_sigmas(sigma, pts)  # (*, 1): one width per point, beside its (*, 1) coordinate
+    else:
+        check_sigma(sigma, zero=False)
     grid = torch.arange(size, dtype=pts.dtype, device=pts.device)
     log_wu = _gaussian_log_weights_1d(pts[..., 0:1], grid, sigma)  # (*, r) over u
     log_wv = _gaussian_log_weights_1d(pts[..., 1:2], grid, sigma)  # (*, r) over v
