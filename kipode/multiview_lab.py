@@ -31,8 +31,9 @@ import torch
 from kipode.approximations import Approximation, parse_approximation
 from kipode.evaluate import DENSE_MAX_RECURSION
 from kipode.likelihood import COUPLED
-from kipode.multiview import ViewpointWidths, information_gains, viewing_directions
+from kipode.multiview import information_gains
 from kipode.multiview_eval import ViewGroup, fused_distribution_for
+from kipode.viewpoints import ViewpointWidths, viewing_directions
 
 __all__ = ["heatmap_width_px", "keypoint_entropy_widths", "entropy_width_px", "fit_viewpoint_widths",
            "camera_angle_deg", "subgroup", "view_pairs",

@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[1] / "kipode"
 #: kipode's layers, lowest first. A module's package prefix matches its submodules (``kipode.data``).
 LAYERS: list[tuple[str, ...]] = [
     ("kipode._checks", "kipode._env", "kipode._io", "kipode._rng", "kipode._kernels", "kipode._configs"),
-    ("kipode.so3", "kipode.camera", "kipode.data.bop_io", "kipode.paper", "kipode.seeds", "kipode.intervals"),
+    ("kipode.so3", "kipode.camera", "kipode.data.bop_io", "kipode.paper", "kipode.seeds", "kipode.intervals",
+     "kipode.viewpoints"),
     ("kipode.approximations",),
     ("kipode.likelihood",),
     ("kipode.distribution", "kipode.objects", "kipode.keypoints", "kipode.rendering", "kipode.toy",

@@ -16,7 +16,6 @@ from kipode.distribution import LOG_UNIFORM, refined_rotation_distribution, rota
 from kipode.likelihood import pose_log_likelihood, translation_grid
 from kipode.multiview import (
     View,
-    ViewpointWidths,
     camera_poses_from_object,
     choose_next_view,
     expected_information_gain,
@@ -28,11 +27,11 @@ from kipode.multiview import (
     pose_in_camera,
     pose_in_world,
     refined_fused_rotation_distribution,
-    viewing_directions,
     views_from_bop_poses,
     world_translation_grid,
 )
 from kipode.oracle import oracle_log_heatmaps, symmetric_oracle_log_heatmaps
+from kipode.viewpoints import ViewpointWidths
 from tests.helpers import (
     BATCH_SHAPES,
     GEN,
@@ -381,37 +380,7 @@ def test_a_view_from_the_side_gains_more_than_the_same_view_again():
     assert bool((blurred >= 0).all()) and float(blurred.max()) < 0.01
 
 
-def test_viewing_directions_point_from_the_object_to_the_camera(scene):
-    _, R0 = scene
-    for deg in (0.0, 70.0, 200.0):
-        cam_R_world, cam_t_world = orbit(deg)
-        centre = -cam_R_world.T @ cam_t_world
-        got = viewing_directions(cam_R_world @ R0, cam_R_world @ T_OBJ + cam_t_world)
-        torch.testing.assert_close(got, R0.T @ (centre - T_OBJ) / 0.5, atol=1e-12, rtol=0)
-    with pytest.raises(ValueError, match="cam_t_obj: a camera at the object's origin"):
-        viewing_directions(EYE, ORIGIN)
-
-
-AXES = torch.cat([EYE, -EYE]).to(F64)  # (6, 3): x, y, z, -x, -y, -z
-
-
-def test_viewpoint_widths_interpolate_log_widths_between_the_views():
-    widths = torch.tensor([[1.0, 2.0]] * 3 + [[4.0, 8.0]] * 3, dtype=F64)  # +axes 1 px / 2 px, -axes 4 / 8
-    m = ViewpointWidths(AXES * 3.0, widths, kappa=30.0)  # directions are normalised
-    torch.testing.assert_close(m(AXES), widths, atol=1e-9, rtol=0)  # at a view: its widths
-    between = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=F64)  # halfway between +x and -x ...
-    m2 = ViewpointWidths(between, widths[[0, 3]], kappa=4.0)
-    torch.testing.assert_close(m2(torch.tensor([[0.0, 1.0, 0.0]], dtype=F64)),
-                               torch.tensor([[2.0, 4.0]], dtype=F64))  # ... the geometric mean of the two
-    flat = ViewpointWidths(AXES, torch.full((6, 5), 2.5, dtype=F64))
-    torch.testing.assert_close(flat(torch.randn(7, 3, dtype=F64, generator=GEN(0))), torch.full((7, 5), 2.5,
-                                                                                                  dtype=F64))
-    for kw, match in ((dict(directions=AXES, widths=torch.zeros(6, 2)), "widths: must be finite positive"),
-                      (dict(directions=AXES, widths=torch.ones(5, 2)), "widths"),
-                      (dict(directions=torch.zeros(6, 3), widths=torch.ones(6, 2)), "directions: a zero"),
-                      (dict(directions=AXES, widths=torch.ones(6, 2), kappa=0), "kappa")):
-        with pytest.raises(ValueError, match=match):
-            ViewpointWidths(**kw)
+AXES = torch.cat([EYE, -EYE])  # (6, 3): x, y, z, -x, -y, -z
 
 
 def test_a_side_the_network_sees_badly_gains_less():
