@@ -135,17 +135,17 @@ def entropy_width_px(log_heatmaps) -> float:
 
 
 def fit_viewpoint_widths(groups: Sequence[ViewGroup], kappa: float = 4.0) -> dict[str, ViewpointWidths]:
-    """Each object's :class:`kipode.multiview.ViewpointWidths`: how wide a network's heatmaps are, from where.
+    """Each object's :class:`kipode.viewpoints.ViewpointWidths`: how wide a network's heatmaps are, by side.
 
     Every view of every group gives one sample: the direction it looked from (the truth's
-    :func:`kipode.multiview.viewing_directions`) and each keypoint's entropy width
+    :func:`kipode.viewpoints.viewing_directions`) and each keypoint's entropy width
     (:func:`keypoint_entropy_widths`). Fit it on views of a seed kept for choices (never the test
     seed the next best view is scored on): it reads the true poses.
 
     Args:
         groups: :class:`kipode.multiview_eval.ViewGroup` made with the network whose heatmaps the next
             best view will predict.
-        kappa: the kernel's concentration (:class:`kipode.multiview.ViewpointWidths`).
+        kappa: the kernel's concentration (:class:`kipode.viewpoints.ViewpointWidths`).
 
     Returns:
         ``{object name: ViewpointWidths}``.
@@ -263,7 +263,7 @@ def next_view_trial(group: ViewGroup, recursion: int = 2, approx: Approximation 
         approx: every view's approximation, in the belief, the gains and the fusion.
         sigma_px: the heatmap model's width of the gains, pixels (``None``: the Gaussian as uncertain
             as the first view's heatmaps, :func:`entropy_width_px`), a
-            :class:`kipode.multiview.ViewpointWidths`, or one per object name (those of
+            :class:`kipode.viewpoints.ViewpointWidths`, or one per object name (those of
             :func:`fit_viewpoint_widths`; the group's is taken).
         samples: rotations drawn from the belief for the gains.
         generator: for the draws.
